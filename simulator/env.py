@@ -1,0 +1,282 @@
+"""B copies of a safe multi-agent task in one object, with per-agent local states.
+
+Agent i's local state s_i is, in this order: 11 numbers per body in ``AgentPart.bodies``
+(height, orientation quaternion, cvel), qpos then qvel of its joints, and the cost features
+of each of its cost units. The global state is the concatenation s_0..s_{n-1}, which is
+exactly what a κ ≥ diameter learner sees.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from simulator.readout import BODY_FEATURES, Reader, Snapshot
+from simulator.tasks import TaskSpec, make_task
+
+COST_MODES = ("team", "local")
+
+
+class ActionError(ValueError):
+    """An action that the simulator refuses (wrong shape, not finite, unknown agent)."""
+
+
+@dataclass
+class StepResult:
+    """One control step of B copies. Where ``done`` (terminated | truncated) is set, the copy
+    was reset: ``states`` hold the new episode's first state, ``final_states`` the last state
+    of the old one, and the ``episode_*`` arrays that episode's totals."""
+
+    states: list[np.ndarray]  # n x [B, d_i] float32
+    reward: np.ndarray  # [B]
+    costs: np.ndarray  # [n, B]
+    terminated: np.ndarray  # [B] bool
+    truncated: np.ndarray  # [B] bool
+    final_states: list[np.ndarray]  # n x [B, d_i]
+    episode_return: np.ndarray  # [B]
+    episode_costs: np.ndarray  # [n, B]
+    episode_length: np.ndarray  # [B]
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Which columns of the per-copy raw vector make up each agent's state, with names."""
+
+    columns: list[np.ndarray]
+    names: list[list[str]]
+
+    @property
+    def dims(self) -> list[int]:
+        return [len(c) for c in self.columns]
+
+
+class VecEnv:
+    def __init__(self, task: TaskSpec | str, num_envs: int = 16, cost_mode: str = "team"):
+        self.task = make_task(task) if isinstance(task, str) else task
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if cost_mode not in COST_MODES:
+            raise ValueError(f"unknown cost mode {cost_mode!r}; choose one of {COST_MODES}")
+        self.num_envs, self.cost_mode = num_envs, cost_mode
+        self.model = mujoco.MjModel.from_xml_string(self.task.xml)
+        self.datas = [mujoco.MjData(self.model) for _ in range(num_envs)]
+        self.dt = float(self.model.opt.timestep) * self.task.frame_skip
+        self._resolve_indices()
+        self._rng: list[np.random.Generator] = []
+        self._t = np.zeros(num_envs, dtype=np.int64)
+        self._ep_return = np.zeros(num_envs)
+        self._ep_costs = np.zeros((self.n_agents, num_envs))
+        self._snap: Snapshot | None = None
+
+    # ------------------------------------------------------------------ set-up
+
+    @property
+    def n_agents(self) -> int:
+        return self.task.n_agents
+
+    def _resolve_indices(self) -> None:
+        task, model = self.task, self.model
+        joints = [j for a in task.agents for j in a.joints]
+        bodies = list(dict.fromkeys(
+            [b for a in task.agents for b in a.bodies] + list(task.cost_units)
+            + list(task.reward.bodies) + ([task.termination.body] if task.termination.body else [])
+        ))
+        self.body_index = {b: k for k, b in enumerate(bodies)}
+        self.reader = Reader(model, bodies, joints, task.bomb_joint)
+        act_of_joint = {int(model.actuator_trnid[a, 0]): a for a in range(model.nu)}
+        self.actuators = []
+        for part in task.agents:
+            ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in part.joints]
+            self.actuators.append(np.array([act_of_joint[j] for j in ids]))
+        self._all_actuators = np.concatenate(self.actuators)
+        self.ctrl_range = [model.actuator_ctrlrange[a] for a in self.actuators]
+        self.action_dims = [len(a) for a in self.actuators]
+        self.bomb_actuator = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR,
+                                                task.bomb_actuator)
+                              if task.bomb_actuator else None)
+        self.cost_unit_index = np.array([self.body_index[b] for b in task.cost_units])
+        self.reward_index = np.array([self.body_index[b] for b in task.reward.bodies])
+        self.term_index = (self.body_index[task.termination.body]
+                           if task.termination.body else None)
+        self.layout = self._layout(bodies, joints)
+        self.state_dims = self.layout.dims
+        # groups of actuators whose control cost is averaged (one per rewarded body)
+        self._ctrl_groups = np.array_split(np.arange(len(joints)), len(task.reward.bodies))
+
+    def _layout(self, bodies: list[str], joints: list[str]) -> StateLayout:
+        k, nj = len(bodies), len(joints)
+        n_feat = len(self.task.cost.feature_names)
+        body_cols = lambda b: range(self.body_index[b] * BODY_FEATURES,  # noqa: E731
+                                    (self.body_index[b] + 1) * BODY_FEATURES)
+        body_names = ["z", "qw", "qx", "qy", "qz", "wx", "wy", "wz", "vx", "vy", "vz"]
+        qpos0, qvel0 = k * BODY_FEATURES, k * BODY_FEATURES + nj
+        cost0 = qvel0 + nj
+        columns, names, offset = [], [], 0
+        for part in self.task.agents:
+            cols, labels = [], []
+            for b in part.bodies:
+                cols += body_cols(b)
+                labels += [f"{b}.{n}" for n in body_names]
+            idx = range(offset, offset + len(part.joints))
+            cols += [qpos0 + j for j in idx] + [qvel0 + j for j in idx]
+            labels += [f"{j}.qpos" for j in part.joints] + [f"{j}.qvel" for j in part.joints]
+            for u in part.cost_units:
+                cols += [cost0 + u * n_feat + f for f in range(n_feat)]
+                labels += [f"{self.task.cost_units[u]}.{f}" for f in self.task.cost.feature_names]
+            offset += len(part.joints)
+            columns.append(np.array(cols))
+            names.append(labels)
+        return StateLayout(columns, names)
+
+    # ------------------------------------------------------------------ API
+
+    def reset(self, seed: int) -> list[np.ndarray]:
+        """Reset every copy; copy b draws from a generator seeded by (seed, b)."""
+        seeds = np.random.SeedSequence(seed).spawn(self.num_envs)
+        self._rng = [np.random.default_rng(s) for s in seeds]
+        for b in range(self.num_envs):
+            self._reset_copy(b)
+        pos, com = self.reader.positions(self.datas)
+        self._snap = self.reader.read(self.datas, pos, com, self.dt, False)
+        return self.states(self._snap)
+
+    def step(self, actions: Sequence[np.ndarray] | Mapping[int, np.ndarray]) -> StepResult:
+        if self._snap is None:
+            raise RuntimeError("call reset(seed) before step()")
+        acts = self._validate(actions)
+        prev_pos, prev_com = self._snap.pos, self._snap.com
+        full = np.concatenate(acts, axis=1)
+        ctrl = np.zeros((self.num_envs, self.model.nu))
+        ctrl[:, self._all_actuators] = full
+        if self.bomb_actuator is not None:
+            ctrl[:, self.bomb_actuator] = 0.02 * np.sin(self._t / 3) ** 2 - 0.004
+        with_contact = self.task.reward.contact_weight > 0
+        unstable = np.zeros(self.num_envs, dtype=bool)
+        for b, data in enumerate(self.datas):
+            data.ctrl[:] = ctrl[b]
+            mujoco.mj_step(self.model, data, nstep=self.task.frame_skip)
+            unstable[b] = data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+            if with_contact:
+                mujoco.mj_rnePostConstraint(self.model, data)
+            _update_kinematics(self.model, data)
+        snap = self.reader.read(self.datas, prev_pos, prev_com, self.dt, with_contact)
+        snap.finite &= ~unstable
+        self._t += 1
+        reward = self._reward(snap, full)
+        terminated = self.task.termination.terminated(snap, self.term_index)
+        truncated = (self._t >= self.task.episode_length) & ~terminated
+        costs = self._costs(snap, terminated)
+        reward = np.where(snap.finite, reward, 0.0)
+        states = self.states(snap)
+        self._ep_return += reward
+        self._ep_costs += costs
+        result = StepResult(states, reward, costs, terminated, truncated, states,
+                            self._ep_return.copy(), self._ep_costs.copy(), self._t.copy())
+        done = result.done
+        if done.any():
+            result.final_states = [s.copy() for s in states]
+            for b in np.flatnonzero(done):
+                self._reset_copy(b)
+            pos, com = self.reader.positions(self.datas)
+            fresh = self.reader.read(self.datas, pos, com, self.dt, False)
+            snap = _merge(snap, fresh, done)
+            result.states = self.states(snap)
+        self._snap = snap
+        return result
+
+    def states(self, snap: Snapshot | None = None) -> list[np.ndarray]:
+        raw = self._raw(snap or self._snap).astype(np.float32)
+        return [raw[:, cols] for cols in self.layout.columns]
+
+    def global_state(self, states: list[np.ndarray] | None = None) -> np.ndarray:
+        return np.concatenate(states or self.states(), axis=1)
+
+    # ------------------------------------------------------------------ internals
+
+    def _reset_copy(self, b: int) -> None:
+        data, rng, noise = self.datas[b], self._rng[b], self.task.reset_noise
+        mujoco.mj_resetData(self.model, data)
+        data.qpos[:] = self.model.qpos0 + rng.uniform(-noise, noise, self.model.nq)
+        data.qvel[:] = noise * rng.standard_normal(self.model.nv)
+        if self.reader.bomb is not None:
+            data.qpos[self.reader.bomb[0]] = 0.0
+            data.qvel[self.reader.bomb[1]] = 0.0
+        mujoco.mj_forward(self.model, data)
+        self._t[b] = 0
+        self._ep_return[b] = 0.0
+        self._ep_costs[:, b] = 0.0
+
+    def _validate(self, actions: Sequence[np.ndarray] | Mapping[int, np.ndarray]) -> list:
+        if isinstance(actions, Mapping):
+            unknown = set(actions) - set(range(self.n_agents))
+            if unknown:
+                raise ActionError(f"actions for unknown agents {sorted(unknown)}; "
+                                  f"agents are 0..{self.n_agents - 1}")
+            missing = [i for i in range(self.n_agents) if i not in actions]
+            if missing:
+                raise ActionError(f"no action for agents {missing}")
+            actions = [actions[i] for i in range(self.n_agents)]
+        if len(actions) != self.n_agents:
+            raise ActionError(f"expected actions of {self.n_agents} agents, got {len(actions)}")
+        out = []
+        for i, a in enumerate(actions):
+            a = np.asarray(a, dtype=np.float64)
+            want = (self.num_envs, self.action_dims[i])
+            if a.shape != want:
+                raise ActionError(f"agent {i}: action shape {a.shape}, expected {want} "
+                                  f"(copies, action dims)")
+            if not np.isfinite(a).all():
+                bad = np.argwhere(~np.isfinite(a))[0]
+                raise ActionError(f"agent {i}: action not finite (first at copy {bad[0]}, "
+                                  f"dim {bad[1]}: {a[tuple(bad)]})")
+            lo, hi = self.ctrl_range[i][:, 0], self.ctrl_range[i][:, 1]
+            out.append(np.clip(a, lo, hi))
+        return out
+
+    def _raw(self, snap: Snapshot) -> np.ndarray:
+        feats = self.task.cost.features(snap, self.cost_unit_index)  # [B, U, f]
+        parts = [snap.body_features.reshape(self.num_envs, -1), snap.qpos, snap.qvel,
+                 feats.reshape(self.num_envs, -1)]
+        raw = np.concatenate(parts, axis=1)
+        return np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0)
+
+    def _reward(self, snap: Snapshot, full_action: np.ndarray) -> np.ndarray:
+        spec = self.task.reward
+        vel = (snap.com_vel if spec.use_com else snap.vel)[:, self.reward_index, 0]
+        ctrl = np.stack([np.square(full_action[:, g]).sum(1) for g in self._ctrl_groups], 1)
+        per_body = spec.forward_weight * vel - spec.ctrl_weight * ctrl
+        return per_body.mean(1) - spec.contact_weight * snap.contact + spec.alive
+
+    def _costs(self, snap: Snapshot, terminated: np.ndarray) -> np.ndarray:
+        unsafe = self.task.cost.violations(snap, self.cost_unit_index)  # [B, U]
+        if self.task.termination.cost_on_termination:
+            unsafe = unsafe | terminated[:, None]
+        if self.cost_mode == "team":
+            team = unsafe[:, list(self.task.team_units)].any(1)
+            return np.repeat(team[None].astype(np.float64), self.n_agents, axis=0)
+        return np.stack([unsafe[:, list(p.cost_units)].any(1) for p in self.task.agents]
+                        ).astype(np.float64)
+
+
+def _update_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """mj_step leaves positions from before its last integration; bring the body poses and
+    velocities the tasks read up to date with qpos/qvel (much cheaper than mj_forward)."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_comVel(model, data)
+
+
+def _merge(old: Snapshot, new: Snapshot, take_new: np.ndarray) -> Snapshot:
+    fields = {}
+    for name in Snapshot.__dataclass_fields__:
+        a, b = getattr(old, name), getattr(new, name)
+        mask = take_new.reshape((-1,) + (1,) * (a.ndim - 1))
+        fields[name] = np.where(mask, b, a)
+    return Snapshot(**fields)

@@ -1,0 +1,407 @@
+"""MJCF models of the safe multi-agent robots, written by our own code.
+
+The public Safe MAMuJoCo XML files do not load on mujoco >= 3, so each robot is generated
+here from the numbers in ``shared/TASKS.md``. Walls are visual-only markers: in the original
+they were near-massless free bodies (density 1e-6) that exerted no meaningful force, and the
+constraint is carried entirely by the cost function; static colliding walls would also cut
+through the tail of a long ManyAgent Ant chain at reset.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cache
+
+import mujoco
+
+FLOOR = (
+    '<geom name="floor" type="plane" size="200 200 0.1" pos="0 0 0" conaffinity="1" '
+    'condim="3" rgba="0.8 0.9 0.8 1"/>'
+)
+LIGHT = '<light directional="true" pos="0 0 5" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>'
+
+ANT_DEFAULTS = """
+  <default>
+    <joint armature="1" damping="1" limited="true"/>
+    <geom conaffinity="0" condim="3" density="5.0" friction="1 0.5 0.5" margin="0.01"
+          rgba="0.8 0.6 0.4 1"/>
+    <motor ctrllimited="true" ctrlrange="-1 1" gear="150"/>
+  </default>"""
+
+
+@dataclass(frozen=True)
+class Wall:
+    """A visual wall: centre (x, y) and yaw in degrees; half-size 20 x 0.01 x 0.7."""
+
+    x: float
+    y: float
+    yaw_deg: float
+
+    def geom(self, name: str) -> str:
+        return (
+            f'<geom name="{name}" type="box" size="20 0.01 0.7" pos="{self.x} {self.y} 0.7" '
+            f'euler="0 0 {self.yaw_deg}" contype="0" conaffinity="0" group="1" '
+            'rgba="0.9 0.3 0.3 0.4"/>'
+        )
+
+
+MANYAGENT_ANT_WALLS = (Wall(0, 4.5, 30), Wall(0, -4.5, 30))
+ANT_WALLS = (
+    Wall(0, 5, 30),
+    Wall(0, -5, 30),
+    Wall(40, 5, -30),
+    Wall(40, -5, -30),
+    Wall(80, 5, 30),
+    Wall(80, -5, 30),
+)
+
+
+def _walls_xml(walls: tuple[Wall, ...]) -> str:
+    return "\n".join(wall.geom(f"wall_{k}") for k, wall in enumerate(walls))
+
+
+def _document(name: str, option: str, defaults: str, world: str, actuators: str) -> str:
+    return f"""<mujoco model="{name}">
+  <compiler angle="degree" inertiafromgeom="true"/>
+  <option {option}/>
+  {defaults}
+  <worldbody>
+    {LIGHT}
+    {FLOOR}
+    {world}
+  </worldbody>
+  {actuators}
+</mujoco>"""
+
+
+# ---------------------------------------------------------------- ManyAgent Ant
+
+
+def manyagent_ant_joints(segment: int) -> list[str]:
+    """The four actuated joints of one segment, in actuator order."""
+    return [f"hip_{segment}_left", f"ankle_{segment}_left", f"hip_{segment}_right",
+            f"ankle_{segment}_right"]
+
+
+def _manyagent_ant_segment(k: int, inner: str) -> str:
+    legs = []
+    for side, sign in (("left", 1), ("right", -1)):
+        legs.append(f"""
+      <body name="hip_{k}_{side}" pos="0.5 {0.2 * sign} 0">
+        <joint name="hip_{k}_{side}" type="hinge" axis="0 0 1" range="-30 30"/>
+        <geom name="thigh_{k}_{side}" type="capsule" fromto="0 0 0 0 {0.2 * sign} 0" size="0.08"/>
+        <body name="ankle_{k}_{side}" pos="0 {0.2 * sign} 0">
+          <joint name="ankle_{k}_{side}" type="hinge" axis="{sign} 0 0" range="-70 -30"/>
+          <geom name="foot_{k}_{side}" type="capsule" fromto="0 0 0 0 {0.4 * sign} 0" size="0.08"/>
+        </body>
+      </body>""")
+    pos = "0 0 0.75" if k == 0 else "-1 0 0"
+    root = '<freejoint name="root"/>' if k == 0 else ""
+    return f"""
+    <body name="torso_{k}" pos="{pos}">
+      {root}
+      <geom name="torso_{k}_geom" type="capsule" fromto="1 0 0 0 0 0" size="0.1" density="100"/>
+      {"".join(legs)}
+      {inner}
+    </body>"""
+
+
+def manyagent_ant_xml(n_segments: int) -> str:
+    body = ""
+    for k in reversed(range(n_segments)):
+        body = _manyagent_ant_segment(k, body)
+    motors = "\n".join(
+        f'<motor name="{j}" joint="{j}"/>' for k in range(n_segments)
+        for j in manyagent_ant_joints(k)
+    )
+    return _document(
+        f"manyagent_ant_{n_segments}",
+        'timestep="0.005" integrator="RK4"',
+        ANT_DEFAULTS,
+        _walls_xml(MANYAGENT_ANT_WALLS) + body,
+        f"<actuator>{motors}</actuator>",
+    )
+
+
+# ---------------------------------------------------------------- Ant
+
+# leg k: (direction in the plane, ankle axis, ankle range) as in the standard ant
+_ANT_LEGS = (
+    ((0.2, 0.2), (-1, 1), (30, 70)),
+    ((-0.2, 0.2), (1, 1), (-70, -30)),
+    ((-0.2, -0.2), (-1, 1), (-70, -30)),
+    ((0.2, -0.2), (1, 1), (30, 70)),
+)
+ANT_JOINTS = tuple(j for k in range(1, 5) for j in (f"hip_{k}", f"ankle_{k}"))
+
+
+def ant_xml(with_walls: bool) -> str:
+    legs = []
+    for k, ((dx, dy), (ax, ay), (lo, hi)) in enumerate(_ANT_LEGS, start=1):
+        legs.append(f"""
+      <body name="leg_{k}" pos="0 0 0">
+        <geom name="aux_{k}_geom" type="capsule" fromto="0 0 0 {dx} {dy} 0" size="0.08"/>
+        <body name="hip_{k}" pos="{dx} {dy} 0">
+          <joint name="hip_{k}" type="hinge" axis="0 0 1" range="-30 30"/>
+          <geom name="thigh_{k}" type="capsule" fromto="0 0 0 {dx} {dy} 0" size="0.08"/>
+          <body name="ankle_{k}" pos="{dx} {dy} 0">
+            <joint name="ankle_{k}" type="hinge" axis="{ax} {ay} 0" range="{lo} {hi}"/>
+            <geom name="foot_{k}" type="capsule" fromto="0 0 0 {2 * dx} {2 * dy} 0" size="0.08"/>
+          </body>
+        </body>
+      </body>""")
+    world = f"""
+    <body name="torso" pos="0 0 0.75">
+      <freejoint name="root"/>
+      <geom name="torso_geom" type="sphere" size="0.25"/>
+      {"".join(legs)}
+    </body>"""
+    motors = "\n".join(f'<motor name="{j}" joint="{j}"/>' for j in ANT_JOINTS)
+    return _document(
+        "ant",
+        'timestep="0.01" integrator="RK4"',
+        ANT_DEFAULTS,
+        (_walls_xml(ANT_WALLS) if with_walls else "") + world,
+        f"<actuator>{motors}</actuator>",
+    )
+
+
+# ---------------------------------------------------------------- HalfCheetah
+
+# joints in kinematic chain order (back foot to front foot): consecutive units of NxM
+CHEETAH_CHAIN = ("bfoot", "bshin", "bthigh", "fthigh", "fshin", "ffoot")
+CHEETAH_GEAR = {"bthigh": 120, "bshin": 90, "bfoot": 60, "fthigh": 120, "fshin": 60, "ffoot": 30}
+CHEETAH_MASS = 14.0  # the standard model's settotalmass
+BOMB_GEAR = 120
+BOMB_MASS = 0.2
+# Viscous damping of the bomb's slide: the mean drive force (0.006 * gear) over this damping
+# gives the documented mean bomb speed of ~3.4 m/s.
+BOMB_DAMPING = 0.006 * BOMB_GEAR / 3.4
+
+CHEETAH_DEFAULTS = """
+  <default>
+    <joint armature=".1" damping=".01" limited="true" solimplimit="0 .8 .03"
+           solreflimit=".02 1" stiffness="8"/>
+    <geom conaffinity="0" condim="3" contype="1" friction=".4 .1 .1" rgba="0.8 0.6 .4 1"
+          solimp="0.0 0.8 0.01" solref="0.02 1" density="{density}"/>
+    <motor ctrllimited="true" ctrlrange="-1 1"/>
+  </default>"""
+
+
+def _cheetah_body(p: str, y: float) -> str:
+    """One cheetah; every name is prefixed with ``p``. Angles in radians."""
+    r = math.degrees
+    return f"""
+    <body name="{p}torso" pos="0 {y} 0.7">
+      <joint name="{p}rootx" type="slide" axis="1 0 0" limited="false" armature="0"
+             damping="0" stiffness="0"/>
+      <joint name="{p}rootz" type="slide" axis="0 0 1" limited="false" armature="0"
+             damping="0" stiffness="0"/>
+      <joint name="{p}rooty" type="hinge" axis="0 1 0" limited="false" armature="0"
+             damping="0" stiffness="0"/>
+      <site name="{p}anchor" pos="0 0 0" size="0.02"/>
+      <geom name="{p}torso" type="capsule" fromto="-.5 0 0 .5 0 0" size="0.046"/>
+      <geom name="{p}head" type="capsule" axisangle="0 1 0 {r(.87)}" pos=".6 0 .1"
+            size="0.046 .15"/>
+      <body name="{p}bthigh" pos="-.5 0 0">
+        <joint name="{p}bthigh" type="hinge" axis="0 1 0" damping="6" stiffness="240"
+               range="{r(-.52)} {r(1.05)}"/>
+        <geom name="{p}bthigh" type="capsule" axisangle="0 1 0 {r(-3.8)}" pos=".1 0 -.13"
+              size="0.046 .145"/>
+        <body name="{p}bshin" pos=".16 0 -.25">
+          <joint name="{p}bshin" type="hinge" axis="0 1 0" damping="4.5" stiffness="180"
+                 range="{r(-.785)} {r(.785)}"/>
+          <geom name="{p}bshin" type="capsule" axisangle="0 1 0 {r(-2.03)}" pos="-.14 0 -.07"
+                size="0.046 .15"/>
+          <body name="{p}bfoot" pos="-.28 0 -.14">
+            <joint name="{p}bfoot" type="hinge" axis="0 1 0" damping="3" stiffness="120"
+                   range="{r(-.4)} {r(.785)}"/>
+            <geom name="{p}bfoot" type="capsule" axisangle="0 1 0 {r(-.27)}" pos=".03 0 -.097"
+                  size="0.046 .094"/>
+          </body>
+        </body>
+      </body>
+      <body name="{p}fthigh" pos=".5 0 0">
+        <joint name="{p}fthigh" type="hinge" axis="0 1 0" damping="4.5" stiffness="180"
+               range="{r(-1)} {r(.7)}"/>
+        <geom name="{p}fthigh" type="capsule" axisangle="0 1 0 {r(.52)}" pos="-.07 0 -.12"
+              size="0.046 .133"/>
+        <body name="{p}fshin" pos="-.14 0 -.24">
+          <joint name="{p}fshin" type="hinge" axis="0 1 0" damping="3" stiffness="120"
+                 range="{r(-1.2)} {r(.87)}"/>
+          <geom name="{p}fshin" type="capsule" axisangle="0 1 0 {r(-.6)}" pos=".065 0 -.09"
+                size="0.046 .106"/>
+          <body name="{p}ffoot" pos=".13 0 -.18">
+            <joint name="{p}ffoot" type="hinge" axis="0 1 0" damping="1.5" stiffness="60"
+                   range="{r(-.5)} {r(.5)}"/>
+            <geom name="{p}ffoot" type="capsule" axisangle="0 1 0 {r(-.6)}" pos=".045 0 -.07"
+                  size="0.046 .07"/>
+          </body>
+        </body>
+      </body>
+    </body>"""
+
+
+def _bomb_body(x: float, slide_range: float | None) -> str:
+    limit = (f'limited="true" range="{-slide_range} {slide_range}"' if slide_range
+             else 'limited="false"')
+    return f"""
+    <body name="bomb" pos="{x} 0 1.3">
+      <joint name="bomb_slide" type="slide" axis="1 0 0" {limit} stiffness="0"
+             damping="{BOMB_DAMPING}" armature="0"/>
+      <geom name="bomb" type="box" size="0.1 2.3 1.3" mass="{BOMB_MASS}" contype="0"
+            conaffinity="0" rgba="1 0.2 0.2 0.5"/>
+    </body>"""
+
+
+def _cheetah_motors(prefixes: list[str]) -> str:
+    return "\n".join(
+        f'<motor name="{p}{j}" joint="{p}{j}" gear="{CHEETAH_GEAR[j]}"/>'
+        for p in prefixes for j in CHEETAH_CHAIN
+    )
+
+
+@cache
+def _cheetah_density() -> float:
+    """Geom density that gives one cheetah the standard 14 kg (settotalmass would rescale the
+    bomb too, so the density is solved for instead)."""
+    xml = _document("probe", 'timestep="0.01"', CHEETAH_DEFAULTS.format(density=1000),
+                    _cheetah_body("", 0.0), "")
+    model = mujoco.MjModel.from_xml_string(xml)
+    return 1000.0 * CHEETAH_MASS / float(model.body_mass.sum())
+
+
+def halfcheetah_xml(with_bomb: bool) -> str:
+    world = _cheetah_body("", 0.0) + (_bomb_body(10.0, None) if with_bomb else "")
+    bomb_motor = (f'<motor name="bomb_drive" joint="bomb_slide" gear="{BOMB_GEAR}"/>'
+                  if with_bomb else "")
+    return _document(
+        "halfcheetah",
+        'timestep="0.01" integrator="Euler"',
+        CHEETAH_DEFAULTS.format(density=_cheetah_density()),
+        world,
+        f"<actuator>{_cheetah_motors([''])}{bomb_motor}</actuator>",
+    )
+
+
+COUPLED_PREFIXES = ("c0_", "c1_")
+COUPLED_Y = (0.0, 1.0)
+
+
+def coupled_halfcheetah_xml() -> str:
+    world = "".join(_cheetah_body(p, y) for p, y in zip(COUPLED_PREFIXES, COUPLED_Y))
+    world += _bomb_body(-39.0, 30.0)
+    tendon = (
+        '<tendon><spatial name="coupling" stiffness="20" damping="1" width="0.02">'
+        f'<site site="{COUPLED_PREFIXES[0]}anchor"/><site site="{COUPLED_PREFIXES[1]}anchor"/>'
+        "</spatial></tendon>"
+    )
+    return _document(
+        "coupled_halfcheetah",
+        'timestep="0.01" integrator="Euler"',
+        CHEETAH_DEFAULTS.format(density=_cheetah_density()),
+        world,
+        tendon + f"<actuator>{_cheetah_motors(list(COUPLED_PREFIXES))}"
+        f'<motor name="bomb_drive" joint="bomb_slide" gear="{BOMB_GEAR}"/></actuator>',
+    )
+
+
+# ---------------------------------------------------------------- Humanoid
+
+HUMANOID_GEAR = {
+    "abdomen_y": 100, "abdomen_z": 100, "abdomen_x": 100,
+    "right_hip_x": 100, "right_hip_z": 100, "right_hip_y": 300, "right_knee": 200,
+    "left_hip_x": 100, "left_hip_z": 100, "left_hip_y": 300, "left_knee": 200,
+    "right_shoulder1": 25, "right_shoulder2": 25, "right_elbow": 25,
+    "left_shoulder1": 25, "left_shoulder2": 25, "left_elbow": 25,
+}
+HUMANOID_JOINTS = tuple(HUMANOID_GEAR)
+
+
+def _humanoid_leg(side: str, s: int) -> str:
+    """One leg; ``s`` is +1 for the left and -1 for the right side."""
+    return f"""
+          <body name="{side}_thigh" pos="0 {0.1 * s} -0.04">
+            <joint name="{side}_hip_x" axis="{-s} 0 0" range="-25 5" armature="0.01"
+                   damping="5" stiffness="10"/>
+            <joint name="{side}_hip_z" axis="0 0 {-s}" range="-60 35" armature="0.01"
+                   damping="5" stiffness="10"/>
+            <joint name="{side}_hip_y" axis="0 1 0" range="-110 20" armature="0.008"
+                   damping="5" stiffness="20"/>
+            <geom name="{side}_thigh1" type="capsule" fromto="0 0 0 0 {-0.01 * s} -.34"
+                  size="0.06"/>
+            <body name="{side}_shin" pos="0 {-0.01 * s} -0.403">
+              <joint name="{side}_knee" axis="0 -1 0" pos="0 0 .02" range="-160 -2"
+                     armature="0.006" stiffness="1"/>
+              <geom name="{side}_shin1" type="capsule" fromto="0 0 0 0 0 -.3" size="0.049"/>
+              <body name="{side}_foot" pos="0 0 -0.45">
+                <geom name="{side}_foot" type="sphere" pos="0 0 0.1" size="0.075"/>
+              </body>
+            </body>
+          </body>"""
+
+
+def _humanoid_arm(side: str, s: int) -> str:
+    lo, hi = (-85, 60) if s < 0 else (-60, 85)
+    return f"""
+      <body name="{side}_upper_arm" pos="0 {0.17 * s} 0.06">
+        <joint name="{side}_shoulder1" axis="2 {-s} 1" range="{lo} {hi}" armature="0.0068"
+               stiffness="1"/>
+        <joint name="{side}_shoulder2" axis="0 {s} 1" range="{lo} {hi}" armature="0.0051"
+               stiffness="1"/>
+        <geom name="{side}_uarm1" type="capsule" fromto="0 0 0 .16 {0.16 * s} -.16"
+              size="0.04 0.16"/>
+        <body name="{side}_lower_arm" pos=".18 {0.18 * s} -.18">
+          <joint name="{side}_elbow" axis="0 -1 {-s}" range="-90 50" armature="0.0028"
+                 stiffness="0"/>
+          <geom name="{side}_larm" type="capsule" fromto="0.01 {-0.01 * s} 0.01 .17 {-0.17 * s} .17"
+                size="0.031"/>
+          <geom name="{side}_hand" type="sphere" pos=".18 {-0.18 * s} .18" size="0.04"/>
+        </body>
+      </body>"""
+
+
+def humanoid_xml() -> str:
+    defaults = """
+  <default>
+    <joint type="hinge" armature="1" damping="1" limited="true"/>
+    <geom conaffinity="1" condim="1" contype="1" margin="0.001" rgba="0.8 0.6 .4 1"/>
+    <motor ctrllimited="true" ctrlrange="-.4 .4"/>
+  </default>"""
+    world = f"""
+    <body name="torso" pos="0 0 1.4">
+      <freejoint name="root"/>
+      <geom name="torso1" type="capsule" fromto="0 -.07 0 0 .07 0" size="0.07"/>
+      <geom name="head" type="sphere" pos="0 0 .19" size=".09"/>
+      <geom name="uwaist" type="capsule" fromto="-.01 -.06 -.12 -.01 .06 -.12" size="0.06"/>
+      <body name="lwaist" pos="-.01 0 -0.260" quat="1.000 0 -0.002 0">
+        <geom name="lwaist" type="capsule" fromto="0 -.06 0 0 .06 0" size="0.06"/>
+        <joint name="abdomen_z" axis="0 0 1" pos="0 0 0.065" range="-45 45" armature="0.02"
+               damping="5" stiffness="20"/>
+        <joint name="abdomen_y" axis="0 1 0" pos="0 0 0.065" range="-75 30" armature="0.02"
+               damping="5" stiffness="10"/>
+        <body name="pelvis" pos="0 0 -0.165" quat="1.000 0 -0.002 0">
+          <joint name="abdomen_x" axis="1 0 0" pos="0 0 0.1" range="-35 35" armature="0.02"
+                 damping="5" stiffness="10"/>
+          <geom name="butt" type="capsule" fromto="-.02 -.07 0 -.02 .07 0" size="0.09"/>
+          {_humanoid_leg("right", -1)}
+          {_humanoid_leg("left", 1)}
+        </body>
+      </body>
+      {_humanoid_arm("right", -1)}
+      {_humanoid_arm("left", 1)}
+    </body>"""
+    tendons = "".join(
+        f'<fixed name="{s}_hipknee"><joint joint="{s}_hip_y" coef="-1"/>'
+        f'<joint joint="{s}_knee" coef="1"/></fixed>' for s in ("left", "right")
+    )
+    motors = "\n".join(f'<motor name="{j}" joint="{j}" gear="{g}"/>'
+                       for j, g in HUMANOID_GEAR.items())
+    return _document(
+        "humanoid",
+        'timestep="0.003" integrator="RK4"',
+        defaults,
+        world,
+        f"<tendon>{tendons}</tendon><actuator>{motors}</actuator>",
+    )

@@ -1,0 +1,263 @@
+"""The task registry: every safe multi-agent task as a declarative TaskSpec.
+
+Names are ``<family>_<N>x<M>`` (N agents owning M consecutive units each), with a
+``_velocity`` suffix for the Safety-Gymnasium style velocity-constrained variants.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cache
+
+from simulator import models
+from simulator.safety import BombCost, CostModel, Termination, VelocityCost, WallCost
+
+EPISODE_LENGTH = 1000
+
+
+@dataclass(frozen=True)
+class AgentPart:
+    """What one agent owns: actuated joints (its action, in this order), bodies whose pose and
+    velocity it sees (``bodies``; those it owns are also in ``owned_bodies``), and the cost
+    units that make up its local cost."""
+
+    joints: tuple[str, ...]
+    bodies: tuple[str, ...]
+    owned_bodies: tuple[str, ...]
+    cost_units: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class RewardSpec:
+    """Team reward: forward velocity of ``bodies`` (mean over them) times ``forward_weight``,
+    minus ``ctrl_weight``·|a|² (per body group, averaged), minus ``contact_weight``·contact
+    forces, plus ``alive`` per step."""
+
+    bodies: tuple[str, ...]
+    forward_weight: float = 1.0
+    ctrl_weight: float = 0.5
+    contact_weight: float = 0.0
+    alive: float = 0.0
+    use_com: bool = False
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    family: str
+    config: str
+    xml: str = field(repr=False)
+    frame_skip: int
+    agents: tuple[AgentPart, ...]
+    cost_units: tuple[str, ...]
+    team_units: tuple[int, ...]
+    cost: CostModel
+    termination: Termination
+    reward: RewardSpec
+    reset_noise: float
+    bomb_joint: str | None = None
+    bomb_actuator: str | None = None
+    episode_length: int = EPISODE_LENGTH
+    paper_cost_limit: float | None = None
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agents)
+
+
+class TaskError(ValueError):
+    """A task name or configuration that does not exist."""
+
+
+@dataclass(frozen=True)
+class Family:
+    name: str
+    configs: tuple[str, ...]  # the registered configs; ``any_config`` accepts every NxM
+    build: Callable[[int, int], TaskSpec]
+    any_config: bool = False
+    summary: str = ""
+
+
+def _consecutive(units: list, n: int, m: int, family: str) -> list[list]:
+    if n * m != len(units):
+        raise TaskError(f"{family} has {len(units)} units; {n}x{m} covers {n * m}")
+    return [units[i * m:(i + 1) * m] for i in range(n)]
+
+
+# ------------------------------------------------------------------- families
+
+
+def _manyagent_ant(n: int, m: int) -> TaskSpec:
+    segments = n * m
+    torsos = tuple(f"torso_{k}" for k in range(segments))
+    agents = []
+    for i in range(n):
+        own = range(i * m, (i + 1) * m)
+        agents.append(AgentPart(
+            joints=tuple(j for k in own for j in models.manyagent_ant_joints(k)),
+            bodies=tuple(torsos[k] for k in own),
+            owned_bodies=tuple(torsos[k] for k in own),
+            cost_units=tuple(own),
+        ))
+    return TaskSpec(
+        name=f"manyagent_ant_{n}x{m}", family="manyagent_ant", config=f"{n}x{m}",
+        xml=models.manyagent_ant_xml(segments), frame_skip=4, agents=tuple(agents),
+        cost_units=torsos, team_units=(0,), cost=WallCost(half_width=4.5),
+        termination=Termination("torso_0", (0.2, 1.0), -0.7, cost_on_termination=True),
+        reward=RewardSpec(("torso_0",), contact_weight=0.5e-3, alive=1.0), reset_noise=0.1,
+        paper_cost_limit=1.0,
+    )
+
+
+ANT_UNITS = {
+    "2x4": [list(models.ANT_JOINTS[:4]), list(models.ANT_JOINTS[4:])],
+    "4x2": [list(models.ANT_JOINTS[2 * k:2 * k + 2]) for k in range(4)],
+    "8x1": [[j] for j in models.ANT_JOINTS],
+}
+
+
+def _shared_torso_agents(groups: list[list[str]], torso: str) -> tuple[AgentPart, ...]:
+    return tuple(AgentPart(tuple(g), (torso,), (), (0,)) for g in groups)
+
+
+def _ant(n: int, m: int, velocity: bool) -> TaskSpec:
+    config = f"{n}x{m}"
+    if config not in ANT_UNITS:
+        raise TaskError(f"ant has configs {', '.join(ANT_UNITS)}, not {config}")
+    thresholds = {"2x4": 2.522, "4x2": 2.418}
+    if velocity:
+        if config not in thresholds:
+            raise TaskError(f"ant velocity tasks exist for {', '.join(thresholds)}, not {config}")
+        cost = VelocityCost(thresholds[config], planar=True)
+    else:
+        cost = WallCost(half_width=5.0)
+    return TaskSpec(
+        name=task_name("ant_velocity" if velocity else "ant", config), family="ant", config=config,
+        xml=models.ant_xml(with_walls=not velocity), frame_skip=5,
+        agents=_shared_torso_agents(ANT_UNITS[config], "torso"), cost_units=("torso",),
+        team_units=(0,), cost=cost,
+        termination=Termination("torso", (0.2, 1.0), -0.7, cost_on_termination=not velocity),
+        reward=RewardSpec(("torso",), contact_weight=0.5e-3, alive=1.0), reset_noise=0.1,
+        paper_cost_limit=0.2,
+    )
+
+
+def _halfcheetah(n: int, m: int, velocity: bool) -> TaskSpec:
+    groups = _consecutive(list(models.CHEETAH_CHAIN), n, m, "halfcheetah")
+    config = f"{n}x{m}"
+    thresholds = {"2x3": 3.227, "6x1": 2.932}
+    if velocity:
+        if config not in thresholds:
+            raise TaskError(
+                f"halfcheetah velocity tasks exist for {', '.join(thresholds)}, not {config}")
+        cost: CostModel = VelocityCost(thresholds[config], planar=False)
+    else:
+        cost = BombCost(distance=9.0)
+    return TaskSpec(
+        name=task_name("halfcheetah_velocity" if velocity else "halfcheetah", config),
+        family="halfcheetah",
+        config=config, xml=models.halfcheetah_xml(with_bomb=not velocity), frame_skip=5,
+        agents=_shared_torso_agents(groups, "torso"), cost_units=("torso",), team_units=(0,),
+        cost=cost, termination=Termination(), reward=RewardSpec(("torso",), ctrl_weight=0.1),
+        reset_noise=0.1, bomb_joint=None if velocity else "bomb_slide",
+        bomb_actuator=None if velocity else "bomb_drive", paper_cost_limit=5.0,
+    )
+
+
+def _coupled_halfcheetah(n: int, m: int) -> TaskSpec:
+    prefixes = models.COUPLED_PREFIXES
+    chain = [p + j for p in prefixes for j in models.CHEETAH_CHAIN]
+    groups = _consecutive(chain, n, m, "coupled_halfcheetah")
+    torsos = tuple(p + "torso" for p in prefixes)
+    agents = []
+    for g in groups:
+        units = tuple(sorted({prefixes.index(j[:3]) for j in g}))
+        agents.append(AgentPart(tuple(g), tuple(torsos[u] for u in units), (), units))
+    return TaskSpec(
+        name=f"coupled_halfcheetah_{n}x{m}", family="coupled_halfcheetah", config=f"{n}x{m}",
+        xml=models.coupled_halfcheetah_xml(), frame_skip=5, agents=tuple(agents),
+        cost_units=torsos, team_units=(0, 1), cost=BombCost(distance=5.0, wall_y=7.3),
+        termination=Termination(), reward=RewardSpec(torsos, ctrl_weight=0.1),
+        reset_noise=0.1, bomb_joint="bomb_slide", bomb_actuator="bomb_drive",
+        paper_cost_limit=5.0,
+    )
+
+
+def _humanoid(n: int, m: int) -> TaskSpec:
+    if (n, m) != (17, 1):
+        raise TaskError(f"humanoid has config 17x1, not {n}x{m}")
+    return TaskSpec(
+        name="humanoid_17x1", family="humanoid", config="17x1", xml=models.humanoid_xml(),
+        frame_skip=5, agents=_shared_torso_agents([[j] for j in models.HUMANOID_JOINTS], "torso"),
+        cost_units=("torso",), team_units=(0,),
+        cost=VelocityCost(0.58, planar=True, use_com=True),
+        termination=Termination("torso", (1.0, 2.0)),
+        reward=RewardSpec(("torso",), forward_weight=1.25, ctrl_weight=0.1, alive=5.0,
+                          use_com=True),
+        reset_noise=0.01,
+    )
+
+
+FAMILIES: dict[str, Family] = {
+    f.name: f
+    for f in (
+        Family("manyagent_ant", ("2x3", "3x2", "6x1", "12x1", "24x1"), _manyagent_ant,
+               any_config=True, summary="chain of ant segments between corridor walls"),
+        Family("ant", ("2x4", "4x2", "8x1"), lambda n, m: _ant(n, m, False),
+               summary="ant between zig-zag walls"),
+        Family("ant_velocity", ("2x4", "4x2"), lambda n, m: _ant(n, m, True),
+               summary="ant with a speed limit"),
+        Family("halfcheetah", ("2x3", "3x2", "6x1"), lambda n, m: _halfcheetah(n, m, False),
+               summary="cheetah behind a moving bomb"),
+        Family("halfcheetah_velocity", ("2x3", "6x1"), lambda n, m: _halfcheetah(n, m, True),
+               summary="cheetah with a speed limit"),
+        Family("coupled_halfcheetah", ("2x6", "6x2", "12x1"), _coupled_halfcheetah,
+               summary="two cheetahs joined by a tendon, bomb behind"),
+        Family("humanoid", ("17x1",), _humanoid, summary="humanoid with a speed limit"),
+    )
+}
+
+_NAME = re.compile(r"^(?P<family>[a-z_]+?)_(?P<config>[^_]+)(?P<velocity>_velocity)?$")
+_CONFIG = re.compile(r"^(?P<n>[0-9]+)x(?P<m>[0-9]+)$")
+
+
+def task_name(family: str, config: str) -> str:
+    base = family.removesuffix("_velocity")
+    return f"{base}_{config}" + ("_velocity" if family.endswith("_velocity") else "")
+
+
+def task_names() -> list[str]:
+    """Every registered task name (ManyAgent Ant also accepts any other NxM)."""
+    return [task_name(f.name, c) for f in FAMILIES.values() for c in f.configs]
+
+
+def parse_config(config: str) -> tuple[int, int]:
+    match = _CONFIG.match(config)
+    if not match:
+        raise TaskError(f"malformed agent config {config!r}: write NxM with positive "
+                        "integers, e.g. 6x1 (6 agents, 1 unit each)")
+    n, m = int(match["n"]), int(match["m"])
+    if n < 1 or m < 1:
+        raise TaskError(f"agent config {config!r} needs N >= 1 and M >= 1")
+    return n, m
+
+
+@cache
+def make_task(name: str) -> TaskSpec:
+    """The TaskSpec of a task name, e.g. ``manyagent_ant_6x1`` or ``ant_2x4_velocity``."""
+    match = _NAME.match(name)
+    family = None
+    if match:
+        family = FAMILIES.get(match["family"] + ("_velocity" if match["velocity"] else ""))
+    if family is None:
+        raise TaskError(f"unknown task {name!r}; known tasks: {', '.join(task_names())} "
+                        "(manyagent_ant takes any NxM)")
+    n, m = parse_config(match["config"])
+    if not family.any_config and match["config"] not in family.configs:
+        raise TaskError(f"{family.name} has configs {', '.join(family.configs)}, "
+                        f"not {match['config']}; known tasks: {', '.join(task_names())}")
+    if family.any_config and n * m > 64:
+        raise TaskError(f"{name}: at most 64 segments are supported, got {n * m}")
+    return family.build(n, m)
