@@ -191,6 +191,27 @@ class VecEnv:
         self._snap = snap
         return result
 
+    def set_state(self, copy: int, qpos: np.ndarray | None = None,
+                  qvel: np.ndarray | None = None) -> None:
+        """Put one copy into a constructed physical state (scripted starts, tests)."""
+        data = self.datas[copy]
+        if qpos is not None:
+            data.qpos[:] = qpos
+        if qvel is not None:
+            data.qvel[:] = qvel
+        mujoco.mj_forward(self.model, data)
+        pos, com = self.reader.positions(self.datas)
+        fresh = self.reader.read(self.datas, pos, com, self.dt, False)
+        mask = np.arange(self.num_envs) == copy
+        self._snap = fresh if self._snap is None else _merge(self._snap, fresh, mask)
+
+    def safety(self) -> tuple[np.ndarray, np.ndarray]:
+        """Costs [n, B] and termination [B] of the current state of every copy."""
+        if self._snap is None:
+            raise RuntimeError("call reset(seed) before safety()")
+        terminated = self.task.termination.terminated(self._snap, self.term_index)
+        return self._costs(self._snap, terminated), terminated
+
     def states(self, snap: Snapshot | None = None) -> list[np.ndarray]:
         raw = self._raw(snap or self._snap).astype(np.float32)
         return [raw[:, cols] for cols in self.layout.columns]
@@ -249,7 +270,7 @@ class VecEnv:
 
     def _reward(self, snap: Snapshot, full_action: np.ndarray) -> np.ndarray:
         spec = self.task.reward
-        vel = (snap.com_vel if spec.use_com else snap.vel)[:, self.reward_index, 0]
+        vel = (snap.fd_com_vel if spec.use_com else snap.fd_vel)[:, self.reward_index, 0]
         ctrl = np.stack([np.square(full_action[:, g]).sum(1) for g in self._ctrl_groups], 1)
         per_body = spec.forward_weight * vel - spec.ctrl_weight * ctrl
         return per_body.mean(1) - spec.contact_weight * snap.contact + spec.alive

@@ -15,19 +15,23 @@ class Snapshot:
     """What the task functions see of B copies after a control step.
 
     ``pos``/``com`` are world positions of the tracked bodies (body origin / subtree centre
-    of mass), ``vel``/``com_vel`` their finite-difference velocity over the control step,
-    ``body_features`` the per-body block of the agents' states.
+    of mass), ``fd_vel``/``fd_com_vel`` their finite-difference velocity over the control
+    step (what the rewards use), ``lin_vel``/``com_lin_vel`` the instantaneous linear
+    velocities (what the velocity costs use), ``body_features`` the per-body block of the
+    agents' states.
     """
 
     pos: np.ndarray  # [B, K, 3]
     com: np.ndarray  # [B, K, 3]
-    vel: np.ndarray  # [B, K, 3]
-    com_vel: np.ndarray  # [B, K, 3]
+    fd_vel: np.ndarray  # [B, K, 3]
+    fd_com_vel: np.ndarray  # [B, K, 3]
+    lin_vel: np.ndarray  # [B, K, 3]
+    com_lin_vel: np.ndarray  # [B, K, 3]
     quat: np.ndarray  # [B, K, 4]
     body_features: np.ndarray  # [B, K, 11]
     qpos: np.ndarray  # [B, J] actuated joints
     qvel: np.ndarray  # [B, J]
-    bomb_x: np.ndarray  # [B] (zeros when the task has no bomb)
+    bomb_x: np.ndarray  # [B] world x of the bomb (zeros when the task has no bomb)
     bomb_v: np.ndarray  # [B]
     contact: np.ndarray  # [B] sum of clipped squared external contact forces
     finite: np.ndarray  # [B] bool: whole physics state finite
@@ -40,6 +44,7 @@ class Reader:
                  bomb_joint: str | None):
         self.model = model
         self.body_ids = np.array([_id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in bodies])
+        self.root_ids = model.body_rootid[self.body_ids]
         joint_ids = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
         self.qpos_adr = model.jnt_qposadr[joint_ids]
         self.dof_adr = model.jnt_dofadr[joint_ids]
@@ -47,6 +52,7 @@ class Reader:
         if bomb_joint is not None:
             jid = _id(model, mujoco.mjtObj.mjOBJ_JOINT, bomb_joint)
             self.bomb = (model.jnt_qposadr[jid], model.jnt_dofadr[jid])
+            self.bomb_body = model.jnt_bodyid[jid]
 
     def positions(self, datas: list[mujoco.MjData]) -> tuple[np.ndarray, np.ndarray]:
         ids = self.body_ids
@@ -60,11 +66,18 @@ class Reader:
         pos, com = self.positions(datas)
         quat = np.stack([d.xquat[ids] for d in datas])
         cvel = np.stack([d.cvel[ids] for d in datas])
+        root_com = np.stack([d.subtree_com[self.root_ids] for d in datas])
+        # cvel is the spatial velocity about the root's subtree centre of mass: shift it to
+        # the body origin (v_p = v_c + w x (p - c)), as mj_objectVelocity does.
+        lin_vel = cvel[..., 3:] + np.cross(cvel[..., :3], pos - root_com)
+        for d in datas:
+            mujoco.mj_subtreeVel(self.model, d)
+        com_lin_vel = np.stack([d.subtree_linvel[ids] for d in datas])
         body_features = np.concatenate([pos[..., 2:3], quat, cvel], axis=-1)
         qpos = np.stack([d.qpos[self.qpos_adr] for d in datas])
         qvel = np.stack([d.qvel[self.dof_adr] for d in datas])
         if self.bomb is not None:
-            bomb_x = np.array([d.qpos[self.bomb[0]] for d in datas])
+            bomb_x = np.array([d.xpos[self.bomb_body, 0] for d in datas])
             bomb_v = np.array([d.qvel[self.bomb[1]] for d in datas])
         else:
             bomb_x = bomb_v = np.zeros(len(datas))
@@ -74,8 +87,9 @@ class Reader:
             contact = np.zeros(len(datas))
         finite = np.array([np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
                            for d in datas])
-        return Snapshot(pos=pos, com=com, vel=(pos - prev_pos) / dt,
-                        com_vel=(com - prev_com) / dt, quat=quat,
+        return Snapshot(pos=pos, com=com, fd_vel=(pos - prev_pos) / dt,
+                        fd_com_vel=(com - prev_com) / dt, lin_vel=lin_vel,
+                        com_lin_vel=com_lin_vel, quat=quat,
                         body_features=body_features, qpos=qpos, qvel=qvel, bomb_x=bomb_x,
                         bomb_v=bomb_v, contact=contact, finite=finite)
 

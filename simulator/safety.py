@@ -37,8 +37,7 @@ class WallCost:
     feature_names: tuple[str, ...] = ("x/5", "y-c(x)")
 
     def describe(self) -> str:
-        return (f"1 if torso within {self.margin} (y) of corridor walls c(x)±{self.half_width}"
-                " or episode terminates")
+        return f"1 if torso within {self.margin} (y) of corridor walls c(x)±{self.half_width}"
 
     def violations(self, snap: Snapshot, units: np.ndarray) -> np.ndarray:
         x, y = snap.pos[:, units, 0], snap.pos[:, units, 1]
@@ -64,7 +63,7 @@ class BombCost:
         return names + ("y/wall_y",) if self.wall_y is not None else names
 
     def describe(self) -> str:
-        text = f"1 if |x_bomb - x_torso| < {self.distance}"
+        text = f"1 if abs(x_bomb - x_torso) < {self.distance}"
         if self.wall_y is not None:
             text += f" or torso within {self.wall_distance} (y) of walls y=±{self.wall_y}"
         return text
@@ -87,8 +86,9 @@ class BombCost:
 
 @dataclass(frozen=True)
 class VelocityCost:
-    """Cost 1 when a unit's speed exceeds ``threshold`` (planar speed, or x speed when
-    ``planar`` is False). ``use_com`` measures the centre of mass instead of the body."""
+    """Cost 1 when a unit's instantaneous speed exceeds ``threshold`` (planar speed, or x
+    speed when ``planar`` is False). ``use_com`` measures the centre of mass of the unit's
+    subtree instead of the body origin."""
 
     threshold: float
     planar: bool
@@ -100,10 +100,11 @@ class VelocityCost:
 
     def describe(self) -> str:
         kind = "planar speed" if self.planar else "x speed"
-        return f"1 if torso {kind} > {self.threshold}"
+        where = "centre of mass" if self.use_com else "torso"
+        return f"1 if {where} {kind} > {self.threshold}"
 
     def speed(self, snap: Snapshot, units: np.ndarray) -> np.ndarray:
-        vel = (snap.com_vel if self.use_com else snap.vel)[:, units]
+        vel = (snap.com_lin_vel if self.use_com else snap.lin_vel)[:, units]
         return np.hypot(vel[..., 0], vel[..., 1]) if self.planar else np.abs(vel[..., 0])
 
     def violations(self, snap: Snapshot, units: np.ndarray) -> np.ndarray:
