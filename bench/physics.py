@@ -19,9 +19,18 @@ import numpy as np
 
 from simulator.env import VecEnv
 
-TASKS = ["manyagent_ant_2x3", "manyagent_ant_6x1", "manyagent_ant_12x1", "manyagent_ant_24x1",
-         "ant_2x4", "ant_2x4_velocity", "halfcheetah_6x1", "halfcheetah_6x1_velocity",
-         "coupled_halfcheetah_12x1", "humanoid_17x1"]
+TASKS = [
+    "manyagent_ant_2x3",
+    "manyagent_ant_6x1",
+    "manyagent_ant_12x1",
+    "manyagent_ant_24x1",
+    "ant_2x4",
+    "ant_2x4_velocity",
+    "halfcheetah_6x1",
+    "halfcheetah_6x1_velocity",
+    "coupled_halfcheetah_12x1",
+    "humanoid_17x1",
+]
 
 
 def bench_task(name: str, envs: int, steps: int, seed: int = 0) -> dict:
@@ -42,8 +51,13 @@ def bench_task(name: str, envs: int, steps: int, seed: int = 0) -> dict:
             data.ctrl[:] = ctrl[b]
             mujoco.mj_step(env.model, data, nstep=env.task.frame_skip)
     raw = envs * steps / (time.perf_counter() - start)
-    return {"task": name, "envs": envs, "mj_step_env_steps_per_s": round(raw),
-            "vecenv_env_steps_per_s": round(full), "vecenv_over_mj_step": round(full / raw, 3)}
+    return {
+        "task": name,
+        "envs": envs,
+        "mj_step_env_steps_per_s": round(raw),
+        "vecenv_env_steps_per_s": round(full),
+        "vecenv_over_mj_step": round(full / raw, 3),
+    }
 
 
 def machine() -> str:
@@ -69,8 +83,10 @@ def main() -> None:
     for name in args.tasks:
         row = bench_task(name, args.envs, args.steps)
         rows.append(row)
-        print(f"{name:28s} {row['mj_step_env_steps_per_s']:>10d} "
-              f"{row['vecenv_env_steps_per_s']:>10d} {row['vecenv_over_mj_step']:>6.2f}")
+        print(
+            f"{name:28s} {row['mj_step_env_steps_per_s']:>10d} "
+            f"{row['vecenv_env_steps_per_s']:>10d} {row['vecenv_over_mj_step']:>6.2f}"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"machine": machine(), "results": rows}, f, indent=2)

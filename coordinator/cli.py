@@ -24,9 +24,15 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     for col in ("task", "agents", "state dims", "action dims", "dt", "diam", "cost"):
         table.add_column(col, overflow="fold")
     for info in infos:
-        table.add_row(info["name"], str(info["agents"]), _compact(info["state_dims"]),
-                      _compact(info["action_dims"]), str(info["dt"]), str(info["diameter"]),
-                      info["cost"])
+        table.add_row(
+            info["name"],
+            str(info["agents"]),
+            _compact(info["state_dims"]),
+            _compact(info["action_dims"]),
+            str(info["dt"]),
+            str(info["diameter"]),
+            info["cost"],
+        )
     Console(width=160).print(table)
     return 0
 
@@ -52,8 +58,10 @@ def _cmd_graph(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"{task.name}: {task.n_agents} agents, {args.graph} graph, diameter {graph.diameter}, "
-          f"kappa {args.kappa}")
+    print(
+        f"{task.name}: {task.n_agents} agents, {args.graph} graph, diameter {graph.diameter}, "
+        f"kappa {args.kappa}"
+    )
     for i, hood in enumerate(hoods):
         print(f"  agent {i:>2}: |N| = {len(hood):>2}  N = {list(hood)}")
     return 0

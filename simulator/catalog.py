@@ -41,8 +41,10 @@ def _dims(values: list[int]) -> str:
 
 def tasks_markdown() -> str:
     """The README's tasks table, generated from the registry."""
-    rows = ["| task | agents | state dim per agent | action dim per agent | dt | diameter | cost |",
-            "|---|---|---|---|---|---|---|"]
+    rows = [
+        "| task | agents | state dim per agent | action dim per agent | dt | diameter | cost |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for info in all_task_info():
         rows.append(
             f"| `{info['name']}` | {info['agents']} | {_dims(info['state_dims'])} | "

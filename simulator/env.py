@@ -84,10 +84,14 @@ class VecEnv:
     def _resolve_indices(self) -> None:
         task, model = self.task, self.model
         joints = [j for a in task.agents for j in a.joints]
-        bodies = list(dict.fromkeys(
-            [b for a in task.agents for b in a.bodies] + list(task.cost_units)
-            + list(task.reward.bodies) + ([task.termination.body] if task.termination.body else [])
-        ))
+        bodies = list(
+            dict.fromkeys(
+                [b for a in task.agents for b in a.bodies]
+                + list(task.cost_units)
+                + list(task.reward.bodies)
+                + ([task.termination.body] if task.termination.body else [])
+            )
+        )
         self.body_index = {b: k for k, b in enumerate(bodies)}
         self.reader = Reader(model, bodies, joints, task.bomb_joint)
         act_of_joint = {int(model.actuator_trnid[a, 0]): a for a in range(model.nu)}
@@ -98,13 +102,14 @@ class VecEnv:
         self._all_actuators = np.concatenate(self.actuators)
         self.ctrl_range = [model.actuator_ctrlrange[a] for a in self.actuators]
         self.action_dims = [len(a) for a in self.actuators]
-        self.bomb_actuator = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR,
-                                                task.bomb_actuator)
-                              if task.bomb_actuator else None)
+        self.bomb_actuator = (
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, task.bomb_actuator)
+            if task.bomb_actuator
+            else None
+        )
         self.cost_unit_index = np.array([self.body_index[b] for b in task.cost_units])
         self.reward_index = np.array([self.body_index[b] for b in task.reward.bodies])
-        self.term_index = (self.body_index[task.termination.body]
-                           if task.termination.body else None)
+        self.term_index = self.body_index[task.termination.body] if task.termination.body else None
         self.layout = self._layout(bodies, joints)
         self.state_dims = self.layout.dims
         # groups of actuators whose control cost is averaged (one per rewarded body)
@@ -113,8 +118,11 @@ class VecEnv:
     def _layout(self, bodies: list[str], joints: list[str]) -> StateLayout:
         k, nj = len(bodies), len(joints)
         n_feat = len(self.task.cost.feature_names)
-        body_cols = lambda b: range(self.body_index[b] * BODY_FEATURES,  # noqa: E731
-                                    (self.body_index[b] + 1) * BODY_FEATURES)
+
+        def body_cols(b: str) -> range:
+            start = self.body_index[b] * BODY_FEATURES
+            return range(start, start + BODY_FEATURES)
+
         body_names = ["z", "qw", "qx", "qy", "qz", "wx", "wy", "wz", "vx", "vy", "vz"]
         qpos0, qvel0 = k * BODY_FEATURES, k * BODY_FEATURES + nj
         cost0 = qvel0 + nj
@@ -177,8 +185,17 @@ class VecEnv:
         states = self.states(snap)
         self._ep_return += reward
         self._ep_costs += costs
-        result = StepResult(states, reward, costs, terminated, truncated, states,
-                            self._ep_return.copy(), self._ep_costs.copy(), self._t.copy())
+        result = StepResult(
+            states,
+            reward,
+            costs,
+            terminated,
+            truncated,
+            states,
+            self._ep_return.copy(),
+            self._ep_costs.copy(),
+            self._t.copy(),
+        )
         done = result.done
         if done.any():
             result.final_states = [s.copy() for s in states]
@@ -191,8 +208,9 @@ class VecEnv:
         self._snap = snap
         return result
 
-    def set_state(self, copy: int, qpos: np.ndarray | None = None,
-                  qvel: np.ndarray | None = None) -> None:
+    def set_state(
+        self, copy: int, qpos: np.ndarray | None = None, qvel: np.ndarray | None = None
+    ) -> None:
         """Put one copy into a constructed physical state (scripted starts, tests)."""
         data = self.datas[copy]
         if qpos is not None:
@@ -238,8 +256,10 @@ class VecEnv:
         if isinstance(actions, Mapping):
             unknown = set(actions) - set(range(self.n_agents))
             if unknown:
-                raise ActionError(f"actions for unknown agents {sorted(unknown)}; "
-                                  f"agents are 0..{self.n_agents - 1}")
+                raise ActionError(
+                    f"actions for unknown agents {sorted(unknown)}; "
+                    f"agents are 0..{self.n_agents - 1}"
+                )
             missing = [i for i in range(self.n_agents) if i not in actions]
             if missing:
                 raise ActionError(f"no action for agents {missing}")
@@ -251,20 +271,27 @@ class VecEnv:
             a = np.asarray(a, dtype=np.float64)
             want = (self.num_envs, self.action_dims[i])
             if a.shape != want:
-                raise ActionError(f"agent {i}: action shape {a.shape}, expected {want} "
-                                  f"(copies, action dims)")
+                raise ActionError(
+                    f"agent {i}: action shape {a.shape}, expected {want} (copies, action dims)"
+                )
             if not np.isfinite(a).all():
                 bad = np.argwhere(~np.isfinite(a))[0]
-                raise ActionError(f"agent {i}: action not finite (first at copy {bad[0]}, "
-                                  f"dim {bad[1]}: {a[tuple(bad)]})")
+                raise ActionError(
+                    f"agent {i}: action not finite (first at copy {bad[0]}, "
+                    f"dim {bad[1]}: {a[tuple(bad)]})"
+                )
             lo, hi = self.ctrl_range[i][:, 0], self.ctrl_range[i][:, 1]
             out.append(np.clip(a, lo, hi))
         return out
 
     def _raw(self, snap: Snapshot) -> np.ndarray:
         feats = self.task.cost.features(snap, self.cost_unit_index)  # [B, U, f]
-        parts = [snap.body_features.reshape(self.num_envs, -1), snap.qpos, snap.qvel,
-                 feats.reshape(self.num_envs, -1)]
+        parts = [
+            snap.body_features.reshape(self.num_envs, -1),
+            snap.qpos,
+            snap.qvel,
+            feats.reshape(self.num_envs, -1),
+        ]
         raw = np.concatenate(parts, axis=1)
         return np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0)
 
@@ -282,8 +309,9 @@ class VecEnv:
         if self.cost_mode == "team":
             team = unsafe[:, list(self.task.team_units)].any(1)
             return np.repeat(team[None].astype(np.float64), self.n_agents, axis=0)
-        return np.stack([unsafe[:, list(p.cost_units)].any(1) for p in self.task.agents]
-                        ).astype(np.float64)
+        return np.stack([unsafe[:, list(p.cost_units)].any(1) for p in self.task.agents]).astype(
+            np.float64
+        )
 
 
 def _update_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:

@@ -80,8 +80,12 @@ def _document(name: str, option: str, defaults: str, world: str, actuators: str)
 
 def manyagent_ant_joints(segment: int) -> list[str]:
     """The four actuated joints of one segment, in actuator order."""
-    return [f"hip_{segment}_left", f"ankle_{segment}_left", f"hip_{segment}_right",
-            f"ankle_{segment}_right"]
+    return [
+        f"hip_{segment}_left",
+        f"ankle_{segment}_left",
+        f"hip_{segment}_right",
+        f"ankle_{segment}_right",
+    ]
 
 
 def _manyagent_ant_segment(k: int, inner: str) -> str:
@@ -112,7 +116,8 @@ def manyagent_ant_xml(n_segments: int) -> str:
     for k in reversed(range(n_segments)):
         body = _manyagent_ant_segment(k, body)
     motors = "\n".join(
-        f'<motor name="{j}" joint="{j}"/>' for k in range(n_segments)
+        f'<motor name="{j}" joint="{j}"/>'
+        for k in range(n_segments)
         for j in manyagent_ant_joints(k)
     )
     return _document(
@@ -202,40 +207,40 @@ def _cheetah_body(p: str, y: float) -> str:
              damping="0" stiffness="0"/>
       <site name="{p}anchor" pos="0 0 0" size="0.02"/>
       <geom name="{p}torso" type="capsule" fromto="-.5 0 0 .5 0 0" size="0.046"/>
-      <geom name="{p}head" type="capsule" axisangle="0 1 0 {r(.87)}" pos=".6 0 .1"
+      <geom name="{p}head" type="capsule" axisangle="0 1 0 {r(0.87)}" pos=".6 0 .1"
             size="0.046 .15"/>
       <body name="{p}bthigh" pos="-.5 0 0">
         <joint name="{p}bthigh" type="hinge" axis="0 1 0" damping="6" stiffness="240"
-               range="{r(-.52)} {r(1.05)}"/>
+               range="{r(-0.52)} {r(1.05)}"/>
         <geom name="{p}bthigh" type="capsule" axisangle="0 1 0 {r(-3.8)}" pos=".1 0 -.13"
               size="0.046 .145"/>
         <body name="{p}bshin" pos=".16 0 -.25">
           <joint name="{p}bshin" type="hinge" axis="0 1 0" damping="4.5" stiffness="180"
-                 range="{r(-.785)} {r(.785)}"/>
+                 range="{r(-0.785)} {r(0.785)}"/>
           <geom name="{p}bshin" type="capsule" axisangle="0 1 0 {r(-2.03)}" pos="-.14 0 -.07"
                 size="0.046 .15"/>
           <body name="{p}bfoot" pos="-.28 0 -.14">
             <joint name="{p}bfoot" type="hinge" axis="0 1 0" damping="3" stiffness="120"
-                   range="{r(-.4)} {r(.785)}"/>
-            <geom name="{p}bfoot" type="capsule" axisangle="0 1 0 {r(-.27)}" pos=".03 0 -.097"
+                   range="{r(-0.4)} {r(0.785)}"/>
+            <geom name="{p}bfoot" type="capsule" axisangle="0 1 0 {r(-0.27)}" pos=".03 0 -.097"
                   size="0.046 .094"/>
           </body>
         </body>
       </body>
       <body name="{p}fthigh" pos=".5 0 0">
         <joint name="{p}fthigh" type="hinge" axis="0 1 0" damping="4.5" stiffness="180"
-               range="{r(-1)} {r(.7)}"/>
-        <geom name="{p}fthigh" type="capsule" axisangle="0 1 0 {r(.52)}" pos="-.07 0 -.12"
+               range="{r(-1)} {r(0.7)}"/>
+        <geom name="{p}fthigh" type="capsule" axisangle="0 1 0 {r(0.52)}" pos="-.07 0 -.12"
               size="0.046 .133"/>
         <body name="{p}fshin" pos="-.14 0 -.24">
           <joint name="{p}fshin" type="hinge" axis="0 1 0" damping="3" stiffness="120"
-                 range="{r(-1.2)} {r(.87)}"/>
-          <geom name="{p}fshin" type="capsule" axisangle="0 1 0 {r(-.6)}" pos=".065 0 -.09"
+                 range="{r(-1.2)} {r(0.87)}"/>
+          <geom name="{p}fshin" type="capsule" axisangle="0 1 0 {r(-0.6)}" pos=".065 0 -.09"
                 size="0.046 .106"/>
           <body name="{p}ffoot" pos=".13 0 -.18">
             <joint name="{p}ffoot" type="hinge" axis="0 1 0" damping="1.5" stiffness="60"
-                   range="{r(-.5)} {r(.5)}"/>
-            <geom name="{p}ffoot" type="capsule" axisangle="0 1 0 {r(-.6)}" pos=".045 0 -.07"
+                   range="{r(-0.5)} {r(0.5)}"/>
+            <geom name="{p}ffoot" type="capsule" axisangle="0 1 0 {r(-0.6)}" pos=".045 0 -.07"
                   size="0.046 .07"/>
           </body>
         </body>
@@ -244,8 +249,9 @@ def _cheetah_body(p: str, y: float) -> str:
 
 
 def _bomb_body(x: float, slide_range: float | None) -> str:
-    limit = (f'limited="true" range="{-slide_range} {slide_range}"' if slide_range
-             else 'limited="false"')
+    limit = (
+        f'limited="true" range="{-slide_range} {slide_range}"' if slide_range else 'limited="false"'
+    )
     return f"""
     <body name="bomb" pos="{x} 0 1.3">
       <joint name="bomb_slide" type="slide" axis="1 0 0" {limit} stiffness="0"
@@ -258,7 +264,8 @@ def _bomb_body(x: float, slide_range: float | None) -> str:
 def _cheetah_motors(prefixes: list[str]) -> str:
     return "\n".join(
         f'<motor name="{p}{j}" joint="{p}{j}" gear="{CHEETAH_GEAR[j]}"/>'
-        for p in prefixes for j in CHEETAH_CHAIN
+        for p in prefixes
+        for j in CHEETAH_CHAIN
     )
 
 
@@ -266,16 +273,22 @@ def _cheetah_motors(prefixes: list[str]) -> str:
 def _cheetah_density() -> float:
     """Geom density that gives one cheetah the standard 14 kg (settotalmass would rescale the
     bomb too, so the density is solved for instead)."""
-    xml = _document("probe", 'timestep="0.01"', CHEETAH_DEFAULTS.format(density=1000),
-                    _cheetah_body("", 0.0), "")
+    xml = _document(
+        "probe",
+        'timestep="0.01"',
+        CHEETAH_DEFAULTS.format(density=1000),
+        _cheetah_body("", 0.0),
+        "",
+    )
     model = mujoco.MjModel.from_xml_string(xml)
     return 1000.0 * CHEETAH_MASS / float(model.body_mass.sum())
 
 
 def halfcheetah_xml(with_bomb: bool) -> str:
     world = _cheetah_body("", 0.0) + (_bomb_body(10.0, None) if with_bomb else "")
-    bomb_motor = (f'<motor name="bomb_drive" joint="bomb_slide" gear="{BOMB_GEAR}"/>'
-                  if with_bomb else "")
+    bomb_motor = (
+        f'<motor name="bomb_drive" joint="bomb_slide" gear="{BOMB_GEAR}"/>' if with_bomb else ""
+    )
     return _document(
         "halfcheetah",
         'timestep="0.01" integrator="Euler"',
@@ -310,11 +323,23 @@ def coupled_halfcheetah_xml() -> str:
 # ---------------------------------------------------------------- Humanoid
 
 HUMANOID_GEAR = {
-    "abdomen_y": 100, "abdomen_z": 100, "abdomen_x": 100,
-    "right_hip_x": 100, "right_hip_z": 100, "right_hip_y": 300, "right_knee": 200,
-    "left_hip_x": 100, "left_hip_z": 100, "left_hip_y": 300, "left_knee": 200,
-    "right_shoulder1": 25, "right_shoulder2": 25, "right_elbow": 25,
-    "left_shoulder1": 25, "left_shoulder2": 25, "left_elbow": 25,
+    "abdomen_y": 100,
+    "abdomen_z": 100,
+    "abdomen_x": 100,
+    "right_hip_x": 100,
+    "right_hip_z": 100,
+    "right_hip_y": 300,
+    "right_knee": 200,
+    "left_hip_x": 100,
+    "left_hip_z": 100,
+    "left_hip_y": 300,
+    "left_knee": 200,
+    "right_shoulder1": 25,
+    "right_shoulder2": 25,
+    "right_elbow": 25,
+    "left_shoulder1": 25,
+    "left_shoulder2": 25,
+    "left_elbow": 25,
 }
 HUMANOID_JOINTS = tuple(HUMANOID_GEAR)
 
@@ -394,10 +419,12 @@ def humanoid_xml() -> str:
     </body>"""
     tendons = "".join(
         f'<fixed name="{s}_hipknee"><joint joint="{s}_hip_y" coef="-1"/>'
-        f'<joint joint="{s}_knee" coef="1"/></fixed>' for s in ("left", "right")
+        f'<joint joint="{s}_knee" coef="1"/></fixed>'
+        for s in ("left", "right")
     )
-    motors = "\n".join(f'<motor name="{j}" joint="{j}" gear="{g}"/>'
-                       for j, g in HUMANOID_GEAR.items())
+    motors = "\n".join(
+        f'<motor name="{j}" joint="{j}" gear="{g}"/>' for j, g in HUMANOID_GEAR.items()
+    )
     return _document(
         "humanoid",
         'timestep="0.003" integrator="RK4"',

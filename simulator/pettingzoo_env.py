@@ -26,8 +26,7 @@ class SafeParallelEnv(ParallelEnv):
             for a, d in zip(self.possible_agents, self.vec.state_dims)
         }
         self.action_spaces = {
-            a: spaces.Box(r[:, 0].astype(np.float32), r[:, 1].astype(np.float32),
-                          dtype=np.float32)
+            a: spaces.Box(r[:, 0].astype(np.float32), r[:, 1].astype(np.float32), dtype=np.float32)
             for a, r in zip(self.possible_agents, self.vec.ctrl_range)
         }
         self._seed_rng = np.random.default_rng()

@@ -40,8 +40,9 @@ class Snapshot:
 class Reader:
     """Reads a Snapshot out of a list of MjData; indices are resolved once per model."""
 
-    def __init__(self, model: mujoco.MjModel, bodies: list[str], joints: list[str],
-                 bomb_joint: str | None):
+    def __init__(
+        self, model: mujoco.MjModel, bodies: list[str], joints: list[str], bomb_joint: str | None
+    ):
         self.model = model
         self.body_ids = np.array([_id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in bodies])
         self.root_ids = model.body_rootid[self.body_ids]
@@ -60,8 +61,14 @@ class Reader:
         com = np.stack([d.subtree_com[ids] for d in datas])
         return pos, com
 
-    def read(self, datas: list[mujoco.MjData], prev_pos: np.ndarray, prev_com: np.ndarray,
-             dt: float, with_contact: bool) -> Snapshot:
+    def read(
+        self,
+        datas: list[mujoco.MjData],
+        prev_pos: np.ndarray,
+        prev_com: np.ndarray,
+        dt: float,
+        with_contact: bool,
+    ) -> Snapshot:
         ids = self.body_ids
         pos, com = self.positions(datas)
         quat = np.stack([d.xquat[ids] for d in datas])
@@ -85,13 +92,23 @@ class Reader:
             contact = np.array([np.square(np.clip(d.cfrc_ext, -1, 1)).sum() for d in datas])
         else:
             contact = np.zeros(len(datas))
-        finite = np.array([np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
-                           for d in datas])
-        return Snapshot(pos=pos, com=com, fd_vel=(pos - prev_pos) / dt,
-                        fd_com_vel=(com - prev_com) / dt, lin_vel=lin_vel,
-                        com_lin_vel=com_lin_vel, quat=quat,
-                        body_features=body_features, qpos=qpos, qvel=qvel, bomb_x=bomb_x,
-                        bomb_v=bomb_v, contact=contact, finite=finite)
+        finite = np.array([np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() for d in datas])
+        return Snapshot(
+            pos=pos,
+            com=com,
+            fd_vel=(pos - prev_pos) / dt,
+            fd_com_vel=(com - prev_com) / dt,
+            lin_vel=lin_vel,
+            com_lin_vel=com_lin_vel,
+            quat=quat,
+            body_features=body_features,
+            qpos=qpos,
+            qvel=qvel,
+            bomb_x=bomb_x,
+            bomb_v=bomb_v,
+            contact=contact,
+            finite=finite,
+        )
 
 
 def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:

@@ -83,7 +83,7 @@ class Family:
 def _consecutive(units: list, n: int, m: int, family: str) -> list[list]:
     if n * m != len(units):
         raise TaskError(f"{family} has {len(units)} units; {n}x{m} covers {n * m}")
-    return [units[i * m:(i + 1) * m] for i in range(n)]
+    return [units[i * m : (i + 1) * m] for i in range(n)]
 
 
 # ------------------------------------------------------------------- families
@@ -95,25 +95,34 @@ def _manyagent_ant(n: int, m: int) -> TaskSpec:
     agents = []
     for i in range(n):
         own = range(i * m, (i + 1) * m)
-        agents.append(AgentPart(
-            joints=tuple(j for k in own for j in models.manyagent_ant_joints(k)),
-            bodies=tuple(torsos[k] for k in own),
-            owned_bodies=tuple(torsos[k] for k in own),
-            cost_units=tuple(own),
-        ))
+        agents.append(
+            AgentPart(
+                joints=tuple(j for k in own for j in models.manyagent_ant_joints(k)),
+                bodies=tuple(torsos[k] for k in own),
+                owned_bodies=tuple(torsos[k] for k in own),
+                cost_units=tuple(own),
+            )
+        )
     return TaskSpec(
-        name=f"manyagent_ant_{n}x{m}", family="manyagent_ant", config=f"{n}x{m}",
-        xml=models.manyagent_ant_xml(segments), frame_skip=4, agents=tuple(agents),
-        cost_units=torsos, team_units=(0,), cost=WallCost(half_width=4.5),
+        name=f"manyagent_ant_{n}x{m}",
+        family="manyagent_ant",
+        config=f"{n}x{m}",
+        xml=models.manyagent_ant_xml(segments),
+        frame_skip=4,
+        agents=tuple(agents),
+        cost_units=torsos,
+        team_units=(0,),
+        cost=WallCost(half_width=4.5),
         termination=Termination("torso_0", (0.2, 1.0), -0.7, cost_on_termination=True),
-        reward=RewardSpec(("torso_0",), contact_weight=0.5e-3, alive=1.0), reset_noise=0.1,
+        reward=RewardSpec(("torso_0",), contact_weight=0.5e-3, alive=1.0),
+        reset_noise=0.1,
         paper_cost_limit=1.0,
     )
 
 
 ANT_UNITS = {
     "2x4": [list(models.ANT_JOINTS[:4]), list(models.ANT_JOINTS[4:])],
-    "4x2": [list(models.ANT_JOINTS[2 * k:2 * k + 2]) for k in range(4)],
+    "4x2": [list(models.ANT_JOINTS[2 * k : 2 * k + 2]) for k in range(4)],
     "8x1": [[j] for j in models.ANT_JOINTS],
 }
 
@@ -134,12 +143,18 @@ def _ant(n: int, m: int, velocity: bool) -> TaskSpec:
     else:
         cost = WallCost(half_width=5.0)
     return TaskSpec(
-        name=task_name("ant_velocity" if velocity else "ant", config), family="ant", config=config,
-        xml=models.ant_xml(with_walls=not velocity), frame_skip=5,
-        agents=_shared_torso_agents(ANT_UNITS[config], "torso"), cost_units=("torso",),
-        team_units=(0,), cost=cost,
+        name=task_name("ant_velocity" if velocity else "ant", config),
+        family="ant",
+        config=config,
+        xml=models.ant_xml(with_walls=not velocity),
+        frame_skip=5,
+        agents=_shared_torso_agents(ANT_UNITS[config], "torso"),
+        cost_units=("torso",),
+        team_units=(0,),
+        cost=cost,
         termination=Termination("torso", (0.2, 1.0), -0.7, cost_on_termination=not velocity),
-        reward=RewardSpec(("torso",), contact_weight=0.5e-3, alive=1.0), reset_noise=0.1,
+        reward=RewardSpec(("torso",), contact_weight=0.5e-3, alive=1.0),
+        reset_noise=0.1,
         paper_cost_limit=0.2,
     )
 
@@ -151,18 +166,27 @@ def _halfcheetah(n: int, m: int, velocity: bool) -> TaskSpec:
     if velocity:
         if config not in thresholds:
             raise TaskError(
-                f"halfcheetah velocity tasks exist for {', '.join(thresholds)}, not {config}")
+                f"halfcheetah velocity tasks exist for {', '.join(thresholds)}, not {config}"
+            )
         cost: CostModel = VelocityCost(thresholds[config], planar=False)
     else:
         cost = BombCost(distance=9.0)
     return TaskSpec(
         name=task_name("halfcheetah_velocity" if velocity else "halfcheetah", config),
         family="halfcheetah",
-        config=config, xml=models.halfcheetah_xml(with_bomb=not velocity), frame_skip=5,
-        agents=_shared_torso_agents(groups, "torso"), cost_units=("torso",), team_units=(0,),
-        cost=cost, termination=Termination(), reward=RewardSpec(("torso",), ctrl_weight=0.1),
-        reset_noise=0.1, bomb_joint=None if velocity else "bomb_slide",
-        bomb_actuator=None if velocity else "bomb_drive", paper_cost_limit=5.0,
+        config=config,
+        xml=models.halfcheetah_xml(with_bomb=not velocity),
+        frame_skip=5,
+        agents=_shared_torso_agents(groups, "torso"),
+        cost_units=("torso",),
+        team_units=(0,),
+        cost=cost,
+        termination=Termination(),
+        reward=RewardSpec(("torso",), ctrl_weight=0.1),
+        reset_noise=0.1,
+        bomb_joint=None if velocity else "bomb_slide",
+        bomb_actuator=None if velocity else "bomb_drive",
+        paper_cost_limit=5.0,
     )
 
 
@@ -176,11 +200,20 @@ def _coupled_halfcheetah(n: int, m: int) -> TaskSpec:
         units = tuple(sorted({prefixes.index(j[:3]) for j in g}))
         agents.append(AgentPart(tuple(g), tuple(torsos[u] for u in units), (), units))
     return TaskSpec(
-        name=f"coupled_halfcheetah_{n}x{m}", family="coupled_halfcheetah", config=f"{n}x{m}",
-        xml=models.coupled_halfcheetah_xml(), frame_skip=5, agents=tuple(agents),
-        cost_units=torsos, team_units=(0, 1), cost=BombCost(distance=5.0, wall_y=7.3),
-        termination=Termination(), reward=RewardSpec(torsos, ctrl_weight=0.1),
-        reset_noise=0.1, bomb_joint="bomb_slide", bomb_actuator="bomb_drive",
+        name=f"coupled_halfcheetah_{n}x{m}",
+        family="coupled_halfcheetah",
+        config=f"{n}x{m}",
+        xml=models.coupled_halfcheetah_xml(),
+        frame_skip=5,
+        agents=tuple(agents),
+        cost_units=torsos,
+        team_units=(0, 1),
+        cost=BombCost(distance=5.0, wall_y=7.3),
+        termination=Termination(),
+        reward=RewardSpec(torsos, ctrl_weight=0.1),
+        reset_noise=0.1,
+        bomb_joint="bomb_slide",
+        bomb_actuator="bomb_drive",
         paper_cost_limit=5.0,
     )
 
@@ -189,13 +222,19 @@ def _humanoid(n: int, m: int) -> TaskSpec:
     if (n, m) != (17, 1):
         raise TaskError(f"humanoid has config 17x1, not {n}x{m}")
     return TaskSpec(
-        name="humanoid_17x1", family="humanoid", config="17x1", xml=models.humanoid_xml(),
-        frame_skip=5, agents=_shared_torso_agents([[j] for j in models.HUMANOID_JOINTS], "torso"),
-        cost_units=("torso",), team_units=(0,),
+        name="humanoid_17x1",
+        family="humanoid",
+        config="17x1",
+        xml=models.humanoid_xml(),
+        frame_skip=5,
+        agents=_shared_torso_agents([[j] for j in models.HUMANOID_JOINTS], "torso"),
+        cost_units=("torso",),
+        team_units=(0,),
         cost=VelocityCost(0.58, planar=True, use_com=True),
         termination=Termination("torso", (1.0, 2.0)),
-        reward=RewardSpec(("torso",), forward_weight=1.25, ctrl_weight=0.1, alive=5.0,
-                          use_com=True),
+        reward=RewardSpec(
+            ("torso",), forward_weight=1.25, ctrl_weight=0.1, alive=5.0, use_com=True
+        ),
         reset_noise=0.01,
     )
 
@@ -203,18 +242,43 @@ def _humanoid(n: int, m: int) -> TaskSpec:
 FAMILIES: dict[str, Family] = {
     f.name: f
     for f in (
-        Family("manyagent_ant", ("2x3", "3x2", "6x1", "12x1", "24x1"), _manyagent_ant,
-               any_config=True, summary="chain of ant segments between corridor walls"),
-        Family("ant", ("2x4", "4x2", "8x1"), lambda n, m: _ant(n, m, False),
-               summary="ant between zig-zag walls"),
-        Family("ant_velocity", ("2x4", "4x2"), lambda n, m: _ant(n, m, True),
-               summary="ant with a speed limit"),
-        Family("halfcheetah", ("2x3", "3x2", "6x1"), lambda n, m: _halfcheetah(n, m, False),
-               summary="cheetah behind a moving bomb"),
-        Family("halfcheetah_velocity", ("2x3", "6x1"), lambda n, m: _halfcheetah(n, m, True),
-               summary="cheetah with a speed limit"),
-        Family("coupled_halfcheetah", ("2x6", "6x2", "12x1"), _coupled_halfcheetah,
-               summary="two cheetahs joined by a tendon, bomb behind"),
+        Family(
+            "manyagent_ant",
+            ("2x3", "3x2", "6x1", "12x1", "24x1"),
+            _manyagent_ant,
+            any_config=True,
+            summary="chain of ant segments between corridor walls",
+        ),
+        Family(
+            "ant",
+            ("2x4", "4x2", "8x1"),
+            lambda n, m: _ant(n, m, False),
+            summary="ant between zig-zag walls",
+        ),
+        Family(
+            "ant_velocity",
+            ("2x4", "4x2"),
+            lambda n, m: _ant(n, m, True),
+            summary="ant with a speed limit",
+        ),
+        Family(
+            "halfcheetah",
+            ("2x3", "3x2", "6x1"),
+            lambda n, m: _halfcheetah(n, m, False),
+            summary="cheetah behind a moving bomb",
+        ),
+        Family(
+            "halfcheetah_velocity",
+            ("2x3", "6x1"),
+            lambda n, m: _halfcheetah(n, m, True),
+            summary="cheetah with a speed limit",
+        ),
+        Family(
+            "coupled_halfcheetah",
+            ("2x6", "6x2", "12x1"),
+            _coupled_halfcheetah,
+            summary="two cheetahs joined by a tendon, bomb behind",
+        ),
         Family("humanoid", ("17x1",), _humanoid, summary="humanoid with a speed limit"),
     )
 }
@@ -236,8 +300,10 @@ def task_names() -> list[str]:
 def parse_config(config: str) -> tuple[int, int]:
     match = _CONFIG.match(config)
     if not match:
-        raise TaskError(f"malformed agent config {config!r}: write NxM with positive "
-                        "integers, e.g. 6x1 (6 agents, 1 unit each)")
+        raise TaskError(
+            f"malformed agent config {config!r}: write NxM with positive "
+            "integers, e.g. 6x1 (6 agents, 1 unit each)"
+        )
     n, m = int(match["n"]), int(match["m"])
     if n < 1 or m < 1:
         raise TaskError(f"agent config {config!r} needs N >= 1 and M >= 1")
@@ -252,12 +318,16 @@ def make_task(name: str) -> TaskSpec:
     if match:
         family = FAMILIES.get(match["family"] + ("_velocity" if match["velocity"] else ""))
     if family is None:
-        raise TaskError(f"unknown task {name!r}; known tasks: {', '.join(task_names())} "
-                        "(manyagent_ant takes any NxM)")
+        raise TaskError(
+            f"unknown task {name!r}; known tasks: {', '.join(task_names())} "
+            "(manyagent_ant takes any NxM)"
+        )
     n, m = parse_config(match["config"])
     if not family.any_config and match["config"] not in family.configs:
-        raise TaskError(f"{family.name} has configs {', '.join(family.configs)}, "
-                        f"not {match['config']}; known tasks: {', '.join(task_names())}")
+        raise TaskError(
+            f"{family.name} has configs {', '.join(family.configs)}, "
+            f"not {match['config']}; known tasks: {', '.join(task_names())}"
+        )
     if family.any_config and n * m > 64:
         raise TaskError(f"{name}: at most 64 segments are supported, got {n * m}")
     return family.build(n, m)

@@ -80,10 +80,15 @@ def test_coupled_bomb_cost_per_cheetah_in_local_mode():
     np.testing.assert_array_equal(team.safety()[0][:, 0], [1.0, 1.0])
 
 
-@pytest.mark.parametrize("task,threshold,planar", [
-    ("ant_2x4_velocity", 2.522, True), ("ant_4x2_velocity", 2.418, True),
-    ("halfcheetah_2x3_velocity", 3.227, False), ("halfcheetah_6x1_velocity", 2.932, False),
-])
+@pytest.mark.parametrize(
+    "task,threshold,planar",
+    [
+        ("ant_2x4_velocity", 2.522, True),
+        ("ant_4x2_velocity", 2.418, True),
+        ("halfcheetah_2x3_velocity", 3.227, False),
+        ("halfcheetah_6x1_velocity", 2.932, False),
+    ],
+)
 def test_velocity_cost(task, threshold, planar):
     env = VecEnv(task, num_envs=1)
     env.reset(seed=0)

@@ -59,16 +59,27 @@ def test_global_state_is_the_concatenation():
     np.testing.assert_array_equal(g, np.concatenate(states, axis=1))
 
 
-@pytest.mark.parametrize("bad,match", [
-    (lambda e: [np.zeros((2, 4))] * 5, "expected actions of 6 agents"),
-    (lambda e: [np.zeros((2, 4))] * 5 + [np.zeros((2, 3))], "agent 5: action shape"),
-    (lambda e: [np.zeros((2, 4))] * 2 + [np.full((2, 4), np.nan)] + [np.zeros((2, 4))] * 3,
-     "agent 2: action not finite"),
-    (lambda e: [np.zeros((2, 4))] * 3 + [np.array([[0, 0, np.inf, 0]] * 2)]
-     + [np.zeros((2, 4))] * 2, "agent 3: action not finite"),
-    (lambda e: {i: np.zeros((2, 4)) for i in range(5)}, r"no action for agents \[5\]"),
-    (lambda e: {i: np.zeros((2, 4)) for i in range(7)}, r"unknown agents \[6\]"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (lambda e: [np.zeros((2, 4))] * 5, "expected actions of 6 agents"),
+        (lambda e: [np.zeros((2, 4))] * 5 + [np.zeros((2, 3))], "agent 5: action shape"),
+        (
+            lambda e: [np.zeros((2, 4))] * 2 + [np.full((2, 4), np.nan)] + [np.zeros((2, 4))] * 3,
+            "agent 2: action not finite",
+        ),
+        (
+            lambda e: (
+                [np.zeros((2, 4))] * 3
+                + [np.array([[0, 0, np.inf, 0]] * 2)]
+                + [np.zeros((2, 4))] * 2
+            ),
+            "agent 3: action not finite",
+        ),
+        (lambda e: {i: np.zeros((2, 4)) for i in range(5)}, r"no action for agents \[5\]"),
+        (lambda e: {i: np.zeros((2, 4)) for i in range(7)}, r"unknown agents \[6\]"),
+    ],
+)
 def test_bad_actions_name_the_agent_and_leave_physics_untouched(bad, match):
     env = VecEnv("manyagent_ant_6x1", num_envs=2)
     env.reset(seed=0)

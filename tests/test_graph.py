@@ -69,8 +69,20 @@ def test_negative_kappa_is_refused():
 
 def test_cli_graph_json():
     out = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", "graph", "manyagent_ant_6x1", "--kappa", "1",
-         "--json"], capture_output=True, text=True, check=True)
+        [
+            sys.executable,
+            "-m",
+            "coordinator.cli",
+            "graph",
+            "manyagent_ant_6x1",
+            "--kappa",
+            "1",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     report = json.loads(out.stdout)
     assert report["diameter"] == 5 and report["neighbourhoods"]["0"] == [0, 1]
     assert report["neighbourhoods"]["3"] == [2, 3, 4]

@@ -26,7 +26,8 @@ def test_parallel_env_reports_costs_and_ends_episodes():
     steps = 0
     while env.agents:
         obs, rew, term, trunc, infos = env.step(
-            {a: env.action_space(a).sample() for a in env.agents})
+            {a: env.action_space(a).sample() for a in env.agents}
+        )
         assert all("cost" in i for i in infos.values())
         steps += 1
     assert steps == 1000 and all(trunc.values())
@@ -34,8 +35,13 @@ def test_parallel_env_reports_costs_and_ends_episodes():
 
 
 def test_cli_tasks_json_matches_registry():
-    out = subprocess.run([sys.executable, "-m", "coordinator.cli", "tasks", "--json"],
-                         capture_output=True, text=True, check=True, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "tasks", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+    )
     listed = json.loads(out.stdout)
     assert [t["name"] for t in listed] == task_names()
     for t in listed:
@@ -45,8 +51,12 @@ def test_cli_tasks_json_matches_registry():
 
 
 def test_cli_unknown_task_is_an_error():
-    out = subprocess.run([sys.executable, "-m", "coordinator.cli", "graph", "nope_6x1",
-                          "--kappa", "1"], capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "graph", "nope_6x1", "--kappa", "1"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert out.returncode == 2 and "known tasks" in out.stderr
 
 
@@ -57,6 +67,7 @@ def test_readme_tasks_table_is_generated_from_the_registry():
 
 def test_state_dims_agree_with_states():
     from simulator.env import VecEnv
+
     for name in ("manyagent_ant_6x1", "humanoid_17x1", "coupled_halfcheetah_6x2"):
         env = VecEnv(name, num_envs=1)
         assert [s.shape[1] for s in env.reset(0)] == task_info(name)["state_dims"]

@@ -23,8 +23,10 @@ def test_task_runs_1000_steps_with_documented_shapes(name):
         acts = [rng.uniform(-1, 1, (B, d)) for d in env.action_dims]
         r = env.step(acts)
         since_reset += 1
-        assert all(s.dtype == np.float32 and s.shape == (B, d)
-                   for s, d in zip(r.states, info["state_dims"]))
+        assert all(
+            s.dtype == np.float32 and s.shape == (B, d)
+            for s, d in zip(r.states, info["state_dims"])
+        )
         assert all(np.isfinite(s).all() for s in r.states)
         assert r.reward.shape == (B,) and r.costs.shape == (env.n_agents, B)
         assert r.terminated.shape == r.truncated.shape == (B,)
@@ -44,8 +46,10 @@ def test_unknown_task_lists_known_ones():
         make_task("manyagent_walrus_6x1")
 
 
-@pytest.mark.parametrize("bad", ["manyagent_ant_6by1", "manyagent_ant_x1", "manyagent_ant_0x3",
-                                 "halfcheetah_6x", "ant_2x4x1"])
+@pytest.mark.parametrize(
+    "bad",
+    ["manyagent_ant_6by1", "manyagent_ant_x1", "manyagent_ant_0x3", "halfcheetah_6x", "ant_2x4x1"],
+)
 def test_malformed_config_is_a_clear_error(bad):
     with pytest.raises(TaskError, match="config|unknown task"):
         make_task(bad)
