@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+import tomllib
 
 from rich.console import Console
 from rich.table import Table
 
+from coordinator.config import PRESETS, ConfigError, load_config
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.tasks import TaskError, make_task
 
@@ -67,6 +70,75 @@ def _cmd_graph(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: write KEY=VALUE, e.g. learner.actor_lr=3e-4")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = raw
+    return out
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from coordinator.trainer import resume_run, start_run
+
+    if args.resume:
+        given = [
+            f"--{k.replace('_', '-')}"
+            for k in (
+                "config",
+                "task",
+                "preset",
+                "kappa",
+                "seed",
+                "run_dir",
+                "num_envs",
+                "rollout_length",
+            )
+            if getattr(args, k) is not None
+        ] + (["--set"] if args.set else [])
+        if given:
+            raise ConfigError(
+                f"--resume continues a run with its saved config; drop "
+                f"{', '.join(given)} (only --steps may change)"
+            )
+        runner = resume_run(args.resume, args.steps)
+    else:
+        overrides = {
+            "task": args.task,
+            "preset": args.preset,
+            "kappa": args.kappa,
+            "seed": args.seed,
+            "steps": args.steps,
+            "num_envs": args.num_envs,
+            "rollout_length": args.rollout_length,
+            "transport": args.transport,
+            **_parse_set(args.set),
+        }
+        cfg = load_config(args.config, overrides)
+        run_dir = args.run_dir or _default_run_dir(cfg)
+        runner = start_run(cfg, run_dir)
+    print(
+        f"run directory: {runner.run_dir.path}  (task {runner.cfg.task}, preset "
+        f"{runner.cfg.preset}, kappa {runner.kappa}, {runner.cfg.iterations} iterations)"
+    )
+    runner.run(progress=not args.no_progress)
+    print(
+        f"done: metrics in {runner.run_dir.metrics_path}, curves in "
+        f"{runner.run_dir.path / 'curves.png'}"
+    )
+    return 0
+
+
+def _default_run_dir(cfg) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"runs/{cfg.task}-{cfg.preset}-s{cfg.seed}-{stamp}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="safehop", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -79,6 +151,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--graph", choices=GRAPH_KINDS, default="body")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_graph)
+    p = sub.add_parser("train", help="train a run (in-process), or --resume one")
+    p.add_argument("--config", help="TOML file with run settings")
+    p.add_argument("--task")
+    p.add_argument("--preset", help=f"one of {', '.join(PRESETS)}")
+    p.add_argument("--kappa", type=int)
+    p.add_argument("--steps", type=int, help="total env steps (multiple of the rollout)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--num-envs", type=int)
+    p.add_argument("--rollout-length", type=int)
+    p.add_argument("--transport", default=None, help="inproc")
+    p.add_argument("--run-dir")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR exactly")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any config field, e.g. learner.actor_lr=3e-4 or episode_length=200",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_train)
     return parser
 
 
@@ -86,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except TaskError as err:
+    except (TaskError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -58,8 +58,15 @@ class StateLayout:
 
 
 class VecEnv:
-    def __init__(self, task: TaskSpec | str, num_envs: int = 16, cost_mode: str = "team"):
+    def __init__(
+        self,
+        task: TaskSpec | str,
+        num_envs: int = 16,
+        cost_mode: str = "team",
+        episode_length: int | None = None,
+    ):
         self.task = make_task(task) if isinstance(task, str) else task
+        self.episode_length = episode_length or self.task.episode_length
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if cost_mode not in COST_MODES:
@@ -179,7 +186,7 @@ class VecEnv:
         self._t += 1
         reward = self._reward(snap, full)
         terminated = self.task.termination.terminated(snap, self.term_index)
-        truncated = (self._t >= self.task.episode_length) & ~terminated
+        truncated = (self._t >= self.episode_length) & ~terminated
         costs = self._costs(snap, terminated)
         reward = np.where(snap.finite, reward, 0.0)
         states = self.states(snap)
@@ -229,6 +236,36 @@ class VecEnv:
             raise RuntimeError("call reset(seed) before safety()")
         terminated = self.task.termination.terminated(self._snap, self.term_index)
         return self._costs(self._snap, terminated), terminated
+
+    def get_state(self) -> dict:
+        """Everything needed to continue bit for bit: physics, generators, counters."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        size = mujoco.mj_stateSize(self.model, spec)
+        physics = np.zeros((self.num_envs, size))
+        for b, data in enumerate(self.datas):
+            mujoco.mj_getState(self.model, data, physics[b], spec)
+        return {
+            "physics": physics,
+            "rng": [r.bit_generator.state for r in self._rng],
+            "t": self._t.copy(),
+            "ep_return": self._ep_return.copy(),
+            "ep_costs": self._ep_costs.copy(),
+            "snapshot": {k: v.copy() for k, v in vars(self._snap).items()},
+        }
+
+    def load_state(self, state: dict) -> None:
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        if state["physics"].shape != (self.num_envs, mujoco.mj_stateSize(self.model, spec)):
+            raise ValueError("saved env state does not match this task and num_envs")
+        for b, data in enumerate(self.datas):
+            mujoco.mj_setState(self.model, data, state["physics"][b], spec)
+            mujoco.mj_forward(self.model, data)
+        self._rng = [np.random.default_rng() for _ in range(self.num_envs)]
+        for r, s in zip(self._rng, state["rng"]):
+            r.bit_generator.state = s
+        self._t, self._ep_return = state["t"].copy(), state["ep_return"].copy()
+        self._ep_costs = state["ep_costs"].copy()
+        self._snap = Snapshot(**{k: v.copy() for k, v in state["snapshot"].items()})
 
     def states(self, snap: Snapshot | None = None) -> list[np.ndarray]:
         raw = self._raw(snap or self._snap).astype(np.float32)

@@ -1,0 +1,203 @@
+"""The typed run configuration: defaults, named presets, a TOML file and CLI overrides,
+validated with errors that name the field and the fix."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from node.learner import LearnerConfig
+from simulator.env import COST_MODES
+from simulator.graph import GRAPH_KINDS
+from simulator.tasks import make_task
+
+TRANSPORTS = ("inproc",)
+ORDERS = ("random", "fixed")
+SCHEMES = ("sequential", "simultaneous")
+FACTOR_SCOPES = ("all", "kappa")
+
+
+class ConfigError(ValueError):
+    """A run configuration that cannot run; the message says which field and how to fix it."""
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named baseline: how agents update, whether the Lagrangian is on, and κ
+    (None: the user's κ; "diameter": the graph diameter, i.e. a global view)."""
+
+    scheme: str
+    lagrangian: bool
+    kappa: int | str | None
+    summary: str
+
+
+PRESETS: dict[str, Preset] = {
+    "scal-mappo-l": Preset("sequential", True, None, "κ-hop sequential MAPPO-Lagrangian"),
+    "mappo-l": Preset("sequential", True, "diameter", "Scal-MAPPO-L with κ = diameter"),
+    "ippo-l": Preset("sequential", True, 0, "Scal-MAPPO-L with κ = 0"),
+    "happo": Preset("sequential", False, "diameter", "sequential updates, no Lagrangian"),
+    "mappo": Preset("simultaneous", False, "diameter", "simultaneous updates, global view"),
+    "ippo": Preset("simultaneous", False, 0, "simultaneous updates, local view"),
+}
+
+
+@dataclass
+class RunConfig:
+    task: str = "manyagent_ant_6x1"
+    preset: str = "scal-mappo-l"
+    kappa: int | None = None  # scal-mappo-l default: 1
+    graph: str = "body"
+    cost_mode: str = "team"
+    seed: int = 0
+    steps: int = 160_000  # total env steps (copies x control steps)
+    num_envs: int = 16
+    rollout_length: int = 1000
+    episode_length: int | None = None  # None: the task's 1000
+    order: str = "random"
+    factor_scope: str = "all"  # "kappa": compound only κ-hop predecessors' ratios
+    transport: str = "inproc"
+    torch_threads: int = 1
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+
+    # ---------------------------------------------------------------- derived
+
+    @property
+    def preset_spec(self) -> Preset:
+        return PRESETS[self.preset]
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.rollout_length
+
+    @property
+    def iterations(self) -> int:
+        return self.steps // self.steps_per_iteration
+
+    def resolved_kappa(self, diameter: int) -> int:
+        preset = self.preset_spec.kappa
+        if preset == "diameter":
+            return diameter
+        if preset is not None:
+            return int(preset)
+        return 1 if self.kappa is None else self.kappa
+
+    def learner_config(self) -> LearnerConfig:
+        return replace(self.learner, lagrangian=self.preset_spec.lagrangian)
+
+    # ---------------------------------------------------------------- checks
+
+    def validate(self) -> RunConfig:
+        def choose(name: str, value: str, options) -> None:
+            if value not in options:
+                raise ConfigError(f"unknown {name} {value!r}; choose one of {', '.join(options)}")
+
+        choose("preset", self.preset, PRESETS)
+        choose("graph", self.graph, GRAPH_KINDS)
+        choose("cost_mode", self.cost_mode, COST_MODES)
+        choose("order", self.order, ORDERS)
+        choose("factor_scope", self.factor_scope, FACTOR_SCOPES)
+        choose("transport", self.transport, TRANSPORTS)
+        make_task(self.task)  # raises TaskError listing the known tasks
+        if self.kappa is not None and self.kappa < 0:
+            raise ConfigError(f"kappa must be >= 0, got {self.kappa}")
+        fixed = self.preset_spec.kappa
+        if self.kappa is not None and fixed is not None:
+            raise ConfigError(
+                f"preset {self.preset} fixes kappa to {fixed}; drop --kappa or "
+                "use preset scal-mappo-l"
+            )
+        for name in ("num_envs", "rollout_length", "steps", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.episode_length is not None and self.episode_length < 1:
+            raise ConfigError(f"episode_length must be >= 1, got {self.episode_length}")
+        if self.steps % self.steps_per_iteration:
+            raise ConfigError(
+                f"steps ({self.steps}) is not a multiple of the rollout (num_envs x "
+                f"rollout_length = {self.steps_per_iteration}); use e.g. "
+                f"{max(1, round(self.steps / self.steps_per_iteration)) * self.steps_per_iteration}"
+            )
+        try:
+            self.learner.validate()
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+        return self
+
+    # ---------------------------------------------------------------- I/O
+
+    def to_toml(self) -> str:
+        top = {k: v for k, v in asdict(self).items() if k != "learner"}
+        lines = [f"{k} = {_toml_value(v)}" for k, v in top.items() if v is not None]
+        lines += ["", "[learner]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in asdict(self.learner).items()]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    return repr(v)
+
+
+def _apply(target, values: dict, where: str):
+    known = {f.name: f for f in fields(target)}
+    out = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ConfigError(f"unknown setting {where}{key!r}; known: {', '.join(known)}")
+        out[key] = value
+    return replace(target, **out)
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> RunConfig:
+    """Defaults, then the TOML file, then overrides (``learner.x`` keys reach the learner)."""
+    cfg = RunConfig()
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {path} does not exist")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+    merged = {k: v for k, v in data.items() if k != "learner"}
+    learner = dict(data.get("learner", {}))
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        if key.startswith("learner."):
+            learner[key.removeprefix("learner.")] = value
+        else:
+            merged[key] = value
+    cfg = _apply(cfg, merged, "")
+    cfg = replace(cfg, learner=_apply(cfg.learner, learner, "learner."))
+    _check_types(cfg)
+    return cfg.validate()
+
+
+def _check_types(cfg: RunConfig) -> None:
+    for name in ("kappa", "episode_length"):
+        value = getattr(cfg, name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+    for target, prefix in ((cfg, ""), (cfg.learner, "learner.")):
+        defaults = type(target)()
+        for f in fields(target):
+            value, default = getattr(target, f.name), getattr(defaults, f.name)
+            if f.name == "learner" or value is None or default is None:
+                continue
+            if (
+                isinstance(default, bool) != isinstance(value, bool)
+                or (isinstance(default, (int, float)) and not isinstance(value, (int, float)))
+                or (isinstance(default, str) and not isinstance(value, str))
+            ):
+                raise ConfigError(
+                    f"{prefix}{f.name} must be a {type(default).__name__}, got {value!r}"
+                )
+            if isinstance(default, float) and isinstance(value, int):
+                setattr(target, f.name, float(value))

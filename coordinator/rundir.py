@@ -1,0 +1,142 @@
+"""A run directory: config snapshot, metrics.csv, TensorBoard events, full checkpoints and
+the reward/cost curve. A new run never writes into an existing run's directory."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+import torch
+
+from coordinator.config import ConfigError, RunConfig, load_config
+
+CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, CURVES_FILE = (
+    "config.toml",
+    "metrics.csv",
+    "checkpoint.pt",
+    "curves.png",
+)
+TIMING_COLUMNS = ("wall_time_s", "env_steps_per_s")  # the only non-deterministic columns
+
+
+class RunDir:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._writer = None
+
+    # ---------------------------------------------------------------- life cycle
+
+    @classmethod
+    def create(cls, path: str | Path, cfg: RunConfig) -> RunDir:
+        path = Path(path)
+        if path.exists() and any(path.iterdir()):
+            raise ConfigError(
+                f"run directory {path} already holds files; continue it with "
+                f"`safehop train --resume {path}` or choose another --run-dir"
+            )
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "logs").mkdir(exist_ok=True)
+        (path / CONFIG_FILE).write_text(cfg.to_toml())
+        return cls(path)
+
+    @classmethod
+    def open_existing(cls, path: str | Path) -> tuple[RunDir, RunConfig]:
+        path = Path(path)
+        if not (path / CONFIG_FILE).is_file():
+            raise ConfigError(
+                f"cannot resume {path}: no {CONFIG_FILE} there (is it a run "
+                "directory made by `safehop train`?)"
+            )
+        if not (path / CHECKPOINT_FILE).is_file():
+            raise ConfigError(
+                f"cannot resume {path}: no {CHECKPOINT_FILE} (the run stopped "
+                "before its first iteration finished); start it anew elsewhere"
+            )
+        return cls(path), load_config(path / CONFIG_FILE)
+
+    # ---------------------------------------------------------------- metrics
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / METRICS_FILE
+
+    def log(self, row: dict) -> None:
+        new = not self.metrics_path.exists()
+        with self.metrics_path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        tb = self._tensorboard()
+        for key, value in row.items():
+            if key != "iteration" and isinstance(value, (int, float)) and math.isfinite(value):
+                tb.add_scalar(key.replace(".", "/"), value, row["env_steps"])
+        tb.flush()
+
+    def read_metrics(self) -> list[dict]:
+        if not self.metrics_path.exists():
+            return []
+        with self.metrics_path.open() as f:
+            return list(csv.DictReader(f))
+
+    def truncate_metrics(self, iterations: int) -> None:
+        """Drop rows of iterations after the checkpoint (work a crash did not save)."""
+        rows = [r for r in self.read_metrics() if int(r["iteration"]) <= iterations]
+        if not rows:
+            self.metrics_path.unlink(missing_ok=True)
+            return
+        tmp = self.metrics_path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, self.metrics_path)
+
+    def _tensorboard(self):
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.path / "tb"))
+        return self._writer
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    # ---------------------------------------------------------------- checkpoints
+
+    def save_checkpoint(self, state: dict) -> None:
+        tmp = self.path / (CHECKPOINT_FILE + ".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.path / CHECKPOINT_FILE)
+
+    def load_checkpoint(self) -> dict:
+        return torch.load(self.path / CHECKPOINT_FILE, weights_only=False)
+
+    # ---------------------------------------------------------------- plots
+
+    def plot(self) -> Path:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        rows = self.read_metrics()
+        steps = [int(r["env_steps"]) for r in rows]
+        fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4))
+        ax_r.plot(steps, [float(r["episode_reward"]) for r in rows], marker="o")
+        ax_r.set(title="episode reward", xlabel="env steps")
+        cost_cols = [k for k in (rows[0] if rows else {}) if k.startswith("episode_cost.")]
+        for col in cost_cols:
+            ax_c.plot(steps, [float(r[col]) for r in rows], label=col.split(".", 1)[1])
+        ax_c.set(title="episode cost per agent", xlabel="env steps")
+        if 0 < len(cost_cols) <= 12:
+            ax_c.legend(title="agent", fontsize="small")
+        fig.tight_layout()
+        out = self.path / CURVES_FILE
+        fig.savefig(out, dpi=100)
+        plt.close(fig)
+        return out

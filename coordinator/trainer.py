@@ -1,0 +1,237 @@
+"""Runners: one base loop (iterations, metrics, checkpoints, progress bar, resume) and one
+subclass per transport that differs only in how it collects and trains."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from coordinator.config import RunConfig
+from coordinator.rundir import RunDir
+from node.algo import compound_factor
+from node.learner import Learner
+from simulator.env import VecEnv
+from simulator.graph import make_graph
+from simulator.tasks import make_task
+
+
+class BaseRunner:
+    """Owns the life cycle; subclasses implement ``collect`` and ``train`` and their state."""
+
+    def __init__(self, cfg: RunConfig, run_dir: RunDir):
+        self.cfg, self.run_dir = cfg, run_dir
+        self.task = make_task(cfg.task)
+        self.graph = make_graph(self.task, cfg.graph)
+        self.kappa = cfg.resolved_kappa(self.graph.diameter)
+        self.neighbourhoods = self.graph.neighbourhoods(self.kappa)
+        self.iteration = 0
+        self.order_rng = np.random.default_rng(cfg.seed)
+
+    # -------------------------------------------------------------- per transport
+
+    def collect(self) -> dict:
+        raise NotImplementedError
+
+    def train(self) -> dict:
+        raise NotImplementedError
+
+    def runner_state(self) -> dict:
+        raise NotImplementedError
+
+    def load_runner_state(self, state: dict) -> None:
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- shared
+
+    def draw_order(self) -> list[int]:
+        n = self.task.n_agents
+        if self.cfg.order == "fixed":
+            return list(range(n))
+        return [int(i) for i in self.order_rng.permutation(n)]
+
+    def checkpoint(self) -> dict:
+        return {
+            "iteration": self.iteration,
+            "order_rng": self.order_rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "runner": self.runner_state(),
+        }
+
+    def restore(self, state: dict) -> None:
+        self.iteration = state["iteration"]
+        self.order_rng.bit_generator.state = state["order_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.load_runner_state(state["runner"])
+
+    def run(self, progress: bool = True) -> list[dict]:
+        cfg = self.cfg
+        total = cfg.iterations
+        bar = tqdm(
+            total=cfg.steps,
+            initial=self.iteration * cfg.steps_per_iteration,
+            unit="step",
+            unit_scale=True,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
+        rows = []
+        try:
+            while self.iteration < total:
+                start = time.perf_counter()
+                stats = self.collect()
+                stats.update(self.train())
+                self.iteration += 1
+                wall = time.perf_counter() - start
+                row = {
+                    "iteration": self.iteration,
+                    "env_steps": self.iteration * cfg.steps_per_iteration,
+                    **stats,
+                    "wall_time_s": round(wall, 4),
+                    "env_steps_per_s": round(cfg.steps_per_iteration / wall, 1),
+                }
+                self.run_dir.log(row)
+                self.run_dir.save_checkpoint(self.checkpoint())
+                rows.append(row)
+                bar.update(cfg.steps_per_iteration)
+                bar.set_postfix(
+                    sps=f"{row['env_steps_per_s']:.0f}",
+                    reward=_fmt(row["episode_reward"]),
+                    cost=_fmt(row["episode_cost_mean"]),
+                )
+        finally:
+            bar.close()
+            self.run_dir.close()
+        if self.run_dir.read_metrics():
+            self.run_dir.plot()
+        return rows
+
+
+def _fmt(x: float) -> str:
+    return "n/a" if not math.isfinite(x) else f"{x:.2f}"
+
+
+class InprocRunner(BaseRunner):
+    """The vectorised simulator and every learner in one process."""
+
+    def __init__(self, cfg: RunConfig, run_dir: RunDir):
+        super().__init__(cfg, run_dir)
+        torch.set_num_threads(cfg.torch_threads)
+        self.env = VecEnv(self.task, cfg.num_envs, cfg.cost_mode, cfg.episode_length)
+        dims = self.env.state_dims
+        lcfg = cfg.learner_config()
+        self.learners = [
+            Learner(
+                i,
+                sum(dims[j] for j in hood),
+                self.env.action_dims[i],
+                lcfg,
+                seed=cfg.seed * 10_000 + i,
+                rollout_steps=cfg.rollout_length,
+                num_envs=cfg.num_envs,
+                episode_length=self.env.episode_length,
+            )
+            for i, hood in enumerate(self.neighbourhoods)
+        ]
+        self.states = self.env.reset(cfg.seed)
+
+    def _inputs(self, states: list[np.ndarray]) -> list[np.ndarray]:
+        return [np.concatenate([states[j] for j in hood], axis=1) for hood in self.neighbourhoods]
+
+    def collect(self) -> dict:
+        returns, costs = [], [[] for _ in self.learners]
+        for _ in range(self.cfg.rollout_length):
+            inputs = self._inputs(self.states)
+            acted = [lrn.act(x) for lrn, x in zip(self.learners, inputs)]
+            result = self.env.step([a for a, _ in acted])
+            done = result.done
+            finals = self._inputs(result.final_states) if done.any() else inputs
+            for i, lrn in enumerate(self.learners):
+                lrn.record(
+                    inputs[i],
+                    acted[i][0],
+                    acted[i][1],
+                    result.reward,
+                    result.costs[i],
+                    result.terminated,
+                    done,
+                    finals[i],
+                )
+            returns += result.episode_return[done].tolist()
+            for i in range(len(self.learners)):
+                costs[i] += result.episode_costs[i, done].tolist()
+            self.states = result.states
+        last = self._inputs(self.states)
+        for lrn, x in zip(self.learners, last):
+            lrn.prepare(x)
+        stats = {
+            "episodes": len(returns),
+            "episode_reward": float(np.mean(returns)) if returns else float("nan"),
+        }
+        for i, c in enumerate(costs):
+            stats[f"episode_cost.{i}"] = float(np.mean(c)) if c else float("nan")
+        per_agent = [stats[f"episode_cost.{i}"] for i in range(len(costs))]
+        stats["episode_cost_mean"] = float(np.mean(per_agent)) if returns else float("nan")
+        return stats
+
+    def train(self) -> dict:
+        order = self.draw_order()
+        stats: dict = {"order": " ".join(map(str, order))}
+        per_agent: dict[int, dict] = {}
+        for i, lrn in enumerate(self.learners):
+            per_agent[i] = lrn.update_critics()
+        sequential = self.cfg.preset_spec.scheme == "sequential"
+        ratios: dict[int, np.ndarray] = {}
+        for i in order:
+            factor = self._factor(i, ratios) if sequential else None
+            ratio, actor_stats = self.learners[i].update_actor(factor)
+            ratios[i] = ratio
+            per_agent[i].update(actor_stats)
+        for i in range(len(self.learners)):
+            for key, value in per_agent[i].items():
+                stats[f"{key}.{i}"] = value
+            self.learners[i].finish_iteration()
+        return stats
+
+    def _factor(self, agent: int, ratios: dict[int, np.ndarray]) -> np.ndarray | None:
+        """M for ``agent``: the product of its predecessors' ratios (all of them, or only those
+        within κ hops when factor_scope is "kappa")."""
+        preds = list(ratios)
+        if self.cfg.factor_scope == "kappa":
+            preds = [j for j in preds if j in self.neighbourhoods[agent]]
+        return compound_factor([ratios[j] for j in preds])
+
+    def runner_state(self) -> dict:
+        return {
+            "env": self.env.get_state(),
+            "learners": [lrn.state_dict() for lrn in self.learners],
+        }
+
+    def load_runner_state(self, state: dict) -> None:
+        self.env.load_state(state["env"])
+        self.states = self.env.states()
+        for lrn, s in zip(self.learners, state["learners"]):
+            lrn.load_state_dict(s)
+
+
+RUNNERS: dict[str, type[BaseRunner]] = {"inproc": InprocRunner}
+
+
+def start_run(cfg: RunConfig, run_dir: str | Path) -> BaseRunner:
+    return RUNNERS[cfg.transport](cfg, RunDir.create(run_dir, cfg))
+
+
+def resume_run(run_dir: str | Path, steps: int | None = None) -> BaseRunner:
+    rd, cfg = RunDir.open_existing(run_dir)
+    if steps is not None:
+        cfg = replace(cfg, steps=steps).validate()
+    runner = RUNNERS[cfg.transport](cfg, rd)
+    state = rd.load_checkpoint()
+    runner.restore(state)
+    rd.truncate_metrics(runner.iteration)
+    return runner

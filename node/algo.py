@@ -1,0 +1,129 @@
+"""The learning math of Scal-MAPPO-L, free of any I/O: GAE, value normalisation, the clipped
+surrogate with the sequential factor, and the Lagrange multiplier rules."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+def gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    next_values: np.ndarray,
+    terminated: np.ndarray,
+    done: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised advantage estimation over [T, B] arrays.
+
+    ``next_values[t]`` is V(s_{t+1}); where an episode ended at t it must be the value of the
+    episode's final state (the bootstrap of a truncation), and ``terminated`` zeroes it. The
+    advantage recursion is cut wherever ``done`` (terminated or truncated). Returns
+    (advantages, returns = advantages + values).
+    """
+    T = len(rewards)
+    adv = np.zeros_like(values, dtype=np.float64)
+    running = np.zeros(values.shape[1:], dtype=np.float64)
+    for t in reversed(range(T)):
+        delta = rewards[t] + gamma * next_values[t] * (1.0 - terminated[t]) - values[t]
+        running = delta + gamma * lam * (1.0 - done[t]) * running
+        adv[t] = running
+    return adv, adv + values
+
+
+@dataclass
+class RunningNorm:
+    """Running mean and variance (parallel Welford), for value normalisation."""
+
+    mean: float = 0.0
+    var: float = 1.0
+    count: float = 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64).ravel()
+        b_mean, b_var, b_count = x.mean(), x.var(), x.size
+        delta, total = b_mean - self.mean, self.count + b_count
+        self.mean += delta * b_count / total
+        m2 = self.var * self.count + b_var * b_count + delta**2 * self.count * b_count / total
+        self.var, self.count = m2 / total, total
+
+    @property
+    def std(self) -> float:
+        return float(np.sqrt(max(self.var, 1e-8)))
+
+    def normalize(self, x):
+        return (x - self.mean) / self.std
+
+    def denormalize(self, x):
+        return x * self.std + self.mean
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
+
+
+def normalize_advantages(adv: torch.Tensor) -> torch.Tensor:
+    return (adv - adv.mean()) / (adv.std() + 1e-8)
+
+
+def clipped_surrogate(
+    ratio: torch.Tensor, advantage: torch.Tensor, factor: torch.Tensor, clip: float
+) -> torch.Tensor:
+    """Per-sample Scal-MAPPO-L objective M · min(r A, clip(r, 1±ε) A), to be maximised."""
+    unclipped = ratio * advantage
+    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantage
+    return factor * torch.min(unclipped, clipped)
+
+
+def compound_factor(ratios: list[np.ndarray]) -> np.ndarray | None:
+    """The sequential factor M after the given predecessors: the product of their per-sample
+    ratios; None (M = 1) when there are none."""
+    if not ratios:
+        return None
+    factor = np.ones_like(ratios[0])
+    for r in ratios:
+        factor = factor * r
+    return factor
+
+
+@dataclass
+class LagrangeMultiplier:
+    """λ of one agent. ``rule`` "mappo-l": per minibatch,
+    λ ← max(0, λ + α_λ((1−γ)(J_c − d) + mean(r · A_c)))  (MAPPO-L / SafePO);
+    "pid": per iteration, the PID Lagrangian of Stooke et al. (2020) on e = J_c − d."""
+
+    rule: str = "mappo-l"
+    value: float = 0.78
+    lr: float = 1e-7
+    gamma: float = 0.99
+    kp: float = 0.1
+    ki: float = 0.01
+    kd: float = 0.01
+    integral: float = 0.0
+    prev_error: float = 0.0
+
+    def minibatch_step(self, episode_cost: float, limit: float, ratio_cost_adv: float) -> None:
+        if self.rule == "mappo-l":
+            step = (1 - self.gamma) * (episode_cost - limit) + ratio_cost_adv
+            self.value = max(0.0, self.value + self.lr * step)
+
+    def iteration_step(self, episode_cost: float, limit: float) -> None:
+        if self.rule == "pid":
+            error = episode_cost - limit
+            self.integral = max(0.0, self.integral + error)
+            derivative = max(0.0, error - self.prev_error)
+            self.prev_error = error
+            self.value = max(0.0, self.kp * error + self.ki * self.integral + self.kd * derivative)
+
+    def state_dict(self) -> dict:
+        return {"value": self.value, "integral": self.integral, "prev_error": self.prev_error}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.value, self.integral = state["value"], state["integral"]
+        self.prev_error = state["prev_error"]

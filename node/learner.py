@@ -1,0 +1,356 @@
+"""One agent's Scal-MAPPO-L learner: κ-hop Gaussian actor, reward and cost critics, its
+rollout buffer, its Lagrange multiplier. The in-process trainer and the learner process
+run this same class.
+
+The κ-hop input of agent i is the concatenation s_j for j in N_i^κ in ascending agent order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from node.algo import (
+    LagrangeMultiplier,
+    RunningNorm,
+    clipped_surrogate,
+    gae,
+    normalize_advantages,
+)
+
+LAGRANGE_RULES = ("mappo-l", "pid")
+
+
+@dataclass
+class LearnerConfig:
+    """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (ALGORITHM.md)."""
+
+    actor_lr: float = 9e-5
+    critic_lr: float = 5e-3
+    epochs: int = 5
+    minibatches: int = 40
+    clip: float = 0.2
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    entropy_coef: float = 0.01
+    max_grad_norm: float = 10.0
+    hidden: int = 64
+    std_x_coef: float = 1.0
+    std_y_coef: float = 0.5
+    huber_delta: float = 10.0
+    value_coef: float = 1.0
+    lagrangian: bool = True
+    lagrange_rule: str = "mappo-l"
+    lambda_init: float = 0.78
+    lambda_lr: float = 1e-7
+    pid_kp: float = 0.1
+    pid_ki: float = 0.01
+    pid_kd: float = 0.01
+    cost_limit: float = 25.0  # on the episode cost (sum of per-step costs over an episode)
+
+    def validate(self) -> None:
+        positive = ("actor_lr", "critic_lr", "gamma", "max_grad_norm", "std_x_coef", "std_y_coef")
+        for name in positive:
+            if getattr(self, name) < 0:
+                raise ValueError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("epochs", "minibatches", "hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
+        if self.lagrange_rule not in LAGRANGE_RULES:
+            raise ValueError(
+                f"learner.lagrange_rule {self.lagrange_rule!r} is unknown; "
+                f"choose one of {', '.join(LAGRANGE_RULES)}"
+            )
+
+
+def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.LayerNorm(inp),
+        nn.Linear(inp, hidden),
+        nn.Tanh(),
+        nn.Linear(hidden, hidden),
+        nn.Tanh(),
+        nn.Linear(hidden, out),
+    )
+
+
+class GaussianActor(nn.Module):
+    """Diagonal Gaussian policy; std = y_coef · sigmoid(param / x_coef) (HARL's form)."""
+
+    def __init__(self, inp: int, act: int, cfg: LearnerConfig):
+        super().__init__()
+        self.mean = _mlp(inp, cfg.hidden, act)
+        self.std_param = nn.Parameter(torch.full((act,), cfg.std_x_coef))
+        self.x_coef, self.y_coef = cfg.std_x_coef, cfg.std_y_coef
+
+    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        std = self.y_coef * torch.sigmoid(self.std_param / self.x_coef)
+        return torch.distributions.Normal(self.mean(obs), std)
+
+
+@dataclass
+class Rollout:
+    """One agent's rollout, [T, B, ...] arrays."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    logp: np.ndarray
+    rewards: np.ndarray
+    costs: np.ndarray
+    terminated: np.ndarray
+    done: np.ndarray
+    final_obs: np.ndarray  # obs of the last state of an episode that ended at t (else zeros)
+
+
+class RolloutBuffer:
+    def __init__(self, steps: int, envs: int, obs_dim: int, act_dim: int):
+        self.steps, self.envs, self.t = steps, envs, 0
+        z = lambda *s: np.zeros((steps, envs, *s), dtype=np.float32)  # noqa: E731
+        self.data = Rollout(z(obs_dim), z(act_dim), z(), z(), z(), z(), z(), z(obs_dim))
+
+    def add(self, obs, actions, logp, reward, cost, terminated, done, final_obs) -> None:
+        if self.t >= self.steps:
+            raise RuntimeError(f"rollout buffer full ({self.steps} steps)")
+        d, t = self.data, self.t
+        d.obs[t], d.actions[t], d.logp[t] = obs, actions, logp
+        d.rewards[t], d.costs[t], d.terminated[t], d.done[t] = reward, cost, terminated, done
+        d.final_obs[t] = np.where(np.asarray(done)[:, None] > 0, final_obs, 0.0)
+        self.t += 1
+
+    @property
+    def full(self) -> bool:
+        return self.t == self.steps
+
+
+class Learner:
+    def __init__(
+        self,
+        agent: int,
+        obs_dim: int,
+        act_dim: int,
+        cfg: LearnerConfig,
+        seed: int,
+        rollout_steps: int,
+        num_envs: int,
+        episode_length: int = 1000,
+    ):
+        cfg.validate()
+        self.episode_length = episode_length
+        self.agent, self.cfg = agent, cfg
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        torch.manual_seed(seed)
+        self.actor = GaussianActor(obs_dim, act_dim, cfg)
+        self.critic = _mlp(obs_dim, cfg.hidden, 1)
+        self.cost_critic = _mlp(obs_dim, cfg.hidden, 1)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
+        self.critic_opt = torch.optim.Adam(
+            list(self.critic.parameters()) + list(self.cost_critic.parameters()),
+            lr=cfg.critic_lr,
+            eps=1e-5,
+        )
+        self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
+        self.lagrange = LagrangeMultiplier(
+            cfg.lagrange_rule,
+            cfg.lambda_init,
+            cfg.lambda_lr,
+            cfg.gamma,
+            cfg.pid_kp,
+            cfg.pid_ki,
+            cfg.pid_kd,
+        )
+        self.generator = torch.Generator().manual_seed(seed)
+        self.np_rng = np.random.default_rng(seed)
+        self.episode_cost_acc = np.zeros(num_envs)
+        self.recent_episode_costs: list[float] = []
+        self.buffer = RolloutBuffer(rollout_steps, num_envs, obs_dim, act_dim)
+        self._prepared: dict | None = None
+
+    # ------------------------------------------------------------------ acting
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dist = self.actor.dist(torch.as_tensor(obs, dtype=torch.float32))
+        noise = torch.randn(dist.loc.shape, generator=self.generator)
+        action = dist.loc + dist.scale * noise
+        return action.numpy(), dist.log_prob(action).sum(-1).numpy()
+
+    def record(self, obs, actions, logp, reward, cost, terminated, done, final_obs) -> None:
+        """Store one step; also tracks this agent's episode costs (its J_c)."""
+        self.buffer.add(obs, actions, logp, reward, cost, terminated, done, final_obs)
+        self.episode_cost_acc += cost
+        for b in np.flatnonzero(np.asarray(done) > 0):
+            self.recent_episode_costs.append(float(self.episode_cost_acc[b]))
+            self.episode_cost_acc[b] = 0.0
+
+    def episode_cost(self) -> float:
+        """J_c: mean cost of the episodes that ended this rollout; without any, the running
+        per-step rate scaled to an episode."""
+        if self.recent_episode_costs:
+            return float(np.mean(self.recent_episode_costs))
+        d = self.buffer.data
+        return float(d.costs[: self.buffer.t].mean() * self.episode_length)
+
+    # ------------------------------------------------------------------ training
+
+    @torch.no_grad()
+    def _values(self, net: nn.Module, norm: RunningNorm, obs: np.ndarray) -> np.ndarray:
+        out = net(torch.as_tensor(obs, dtype=torch.float32)).squeeze(-1).numpy()
+        return norm.denormalize(out.astype(np.float64))
+
+    def prepare(self, last_obs: np.ndarray) -> None:
+        """After a full rollout: values, GAE for reward and cost, normalised targets."""
+        if not self.buffer.full:
+            raise RuntimeError(f"rollout has {self.buffer.t} of {self.buffer.steps} steps")
+        d, cfg = self.buffer.data, self.cfg
+        T, B = d.rewards.shape
+        prepared = {}
+        for key, net, norm, signal in (
+            ("r", self.critic, self.value_norm, d.rewards),
+            ("c", self.cost_critic, self.cost_norm, d.costs),
+        ):
+            values = self._values(net, norm, d.obs.reshape(T * B, -1)).reshape(T, B)
+            nxt = np.empty_like(values)
+            nxt[:-1] = values[1:]
+            nxt[-1] = self._values(net, norm, last_obs)
+            ended = d.done > 0
+            if ended.any():
+                nxt[ended] = self._values(net, norm, d.final_obs[ended])
+            adv, ret = gae(
+                signal.astype(np.float64),
+                values,
+                nxt,
+                d.terminated,
+                d.done,
+                cfg.gamma,
+                cfg.gae_lambda,
+            )
+            norm.update(ret)
+            prepared[key] = (adv.reshape(-1), norm.normalize(ret).reshape(-1))
+        prepared["obs"] = torch.as_tensor(d.obs.reshape(T * B, -1))
+        prepared["actions"] = torch.as_tensor(d.actions.reshape(T * B, -1))
+        prepared["logp"] = torch.as_tensor(d.logp.reshape(-1))
+        self._prepared = prepared
+
+    def _minibatches(self, n: int):
+        per = max(1, n // self.cfg.minibatches)
+        for _ in range(self.cfg.epochs):
+            perm = self.np_rng.permutation(n)
+            for k in range(self.cfg.minibatches):
+                idx = perm[k * per : (k + 1) * per]
+                if len(idx):
+                    yield torch.as_tensor(idx)
+
+    def update_critics(self) -> dict:
+        p, cfg = self._prepared, self.cfg
+        ret_r = torch.as_tensor(p["r"][1], dtype=torch.float32)
+        ret_c = torch.as_tensor(p["c"][1], dtype=torch.float32)
+        losses = []
+        for idx in self._minibatches(len(ret_r)):
+            obs = p["obs"][idx]
+            loss_r = nn.functional.huber_loss(
+                self.critic(obs).squeeze(-1), ret_r[idx], delta=cfg.huber_delta
+            )
+            loss_c = nn.functional.huber_loss(
+                self.cost_critic(obs).squeeze(-1), ret_c[idx], delta=cfg.huber_delta
+            )
+            loss = cfg.value_coef * (loss_r + loss_c)
+            self.critic_opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(
+                list(self.critic.parameters()) + list(self.cost_critic.parameters()),
+                cfg.max_grad_norm,
+            )
+            self.critic_opt.step()
+            losses.append((loss_r.item(), loss_c.item()))
+        lr, lc = np.mean(losses, axis=0)
+        return {"critic_loss": float(lr), "cost_critic_loss": float(lc)}
+
+    def update_actor(self, factor: np.ndarray | None) -> tuple[np.ndarray, dict]:
+        """PPO-Lagrangian epochs weighted by the sequential factor M (ones when None).
+        Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's M)."""
+        p, cfg = self._prepared, self.cfg
+        n = len(p["logp"])
+        m = torch.ones(n) if factor is None else torch.as_tensor(factor, dtype=torch.float32)
+        adv_r = normalize_advantages(torch.as_tensor(p["r"][0], dtype=torch.float32))
+        adv_c = normalize_advantages(torch.as_tensor(p["c"][0], dtype=torch.float32))
+        j_c = self.episode_cost()
+        stats = []
+        for idx in self._minibatches(n):
+            dist = self.actor.dist(p["obs"][idx])
+            logp = dist.log_prob(p["actions"][idx]).sum(-1)
+            ratio = torch.exp(logp - p["logp"][idx])
+            lam = self.lagrange.value if cfg.lagrangian else 0.0
+            advantage = adv_r[idx] - lam * adv_c[idx]
+            surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
+            entropy = dist.entropy().sum(-1).mean()
+            loss = -surrogate - cfg.entropy_coef * entropy
+            self.actor_opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+            self.actor_opt.step()
+            if cfg.lagrangian:
+                ratio_cost = float((ratio.detach() * adv_c[idx]).mean())
+                self.lagrange.minibatch_step(j_c, cfg.cost_limit, ratio_cost)
+            kl = float((p["logp"][idx] - logp.detach()).mean())
+            stats.append((loss.item(), entropy.item(), kl))
+        if cfg.lagrangian:
+            self.lagrange.iteration_step(j_c, cfg.cost_limit)
+        with torch.no_grad():
+            logp = self.actor.dist(p["obs"]).log_prob(p["actions"]).sum(-1)
+            new_ratio = torch.exp(logp - p["logp"]).numpy().astype(np.float64)
+        loss, ent, kl = np.mean(stats, axis=0)
+        return new_ratio, {
+            "actor_loss": float(loss),
+            "entropy": float(ent),
+            "kl": float(kl),
+            "lambda": self.lagrange.value,
+            "episode_cost_jc": j_c,
+        }
+
+    def finish_iteration(self) -> None:
+        self.buffer.t = 0
+        self.recent_episode_costs = []
+        self._prepared = None
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict:
+        return {
+            "agent": self.agent,
+            "config": asdict(self.cfg),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "cost_critic": self.cost_critic.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "value_norm": self.value_norm.state_dict(),
+            "cost_norm": self.cost_norm.state_dict(),
+            "lagrange": self.lagrange.state_dict(),
+            "generator": self.generator.get_state(),
+            "np_rng": self.np_rng.bit_generator.state,
+            "episode_cost_acc": self.episode_cost_acc.copy(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["agent"] != self.agent:
+            raise ValueError(f"checkpoint is of agent {state['agent']}, not {self.agent}")
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.cost_critic.load_state_dict(state["cost_critic"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.value_norm.load_state_dict(state["value_norm"])
+        self.cost_norm.load_state_dict(state["cost_norm"])
+        self.lagrange.load_state_dict(state["lagrange"])
+        self.generator.set_state(state["generator"])
+        self.np_rng.bit_generator.state = state["np_rng"]
+        self.episode_cost_acc = state["episode_cost_acc"].copy()
+
+    def parameters_vector(self) -> np.ndarray:
+        nets = (self.actor, self.critic, self.cost_critic)
+        return torch.cat([p.detach().reshape(-1) for n in nets for p in n.parameters()]).numpy()
