@@ -1,0 +1,87 @@
+"""The learning math against hand-computed values."""
+
+import numpy as np
+import pytest
+import torch
+
+from node.algo import LagrangeMultiplier, RunningNorm, clipped_surrogate, compound_factor, gae
+
+
+def test_gae_with_a_terminal_in_the_middle():
+    gamma, lam = 0.9, 0.8
+    r = np.array([[1.0], [2.0], [3.0], [4.0]])
+    v = np.array([[0.5], [1.0], [1.5], [2.0]])
+    # episode ends (terminated) at t = 1; next_values[1] is the final state's value, unused
+    nxt = np.array([[1.0], [9.9], [2.0], [2.5]])
+    term = np.array([[0.0], [1.0], [0.0], [0.0]])
+    adv, ret = gae(r, v, nxt, term, term, gamma, lam)
+    d3 = 4 + 0.9 * 2.5 - 2.0  # 4.25
+    d2 = 3 + 0.9 * 2.0 - 1.5  # 3.3
+    d1 = 2 - 1.0  # terminal: no bootstrap
+    d0 = 1 + 0.9 * 1.0 - 0.5  # 1.4
+    a3 = d3
+    a2 = d2 + 0.72 * a3
+    a1 = d1  # the recursion is cut at the terminal
+    a0 = d0 + 0.72 * a1
+    np.testing.assert_allclose(adv[:, 0], [a0, a1, a2, a3])
+    np.testing.assert_allclose(ret, adv + v)
+
+
+def test_gae_bootstraps_a_truncation_from_the_final_state():
+    r, v = np.array([[1.0], [1.0]]), np.array([[0.0], [0.0]])
+    nxt = np.array([[0.0], [5.0]])  # value of the truncated episode's final state
+    adv, _ = gae(r, v, nxt, np.zeros((2, 1)), np.array([[0.0], [1.0]]), 0.5, 1.0)
+    np.testing.assert_allclose(adv[:, 0], [1 + 0.5 * (1 + 0.5 * 5), 1 + 0.5 * 5])
+
+
+def test_factor_compounds_over_a_three_agent_order():
+    r1, r2, r3 = np.array([1.1, 0.9]), np.array([1.2, 0.5]), np.array([0.8, 2.0])
+    assert compound_factor([]) is None
+    np.testing.assert_allclose(compound_factor([r1]), r1)
+    np.testing.assert_allclose(compound_factor([r1, r2]), [1.32, 0.45])
+    np.testing.assert_allclose(compound_factor([r1, r2, r3]), [1.056, 0.9])
+
+
+def test_clipped_surrogate():
+    ratio = torch.tensor([1.5, 0.5, 1.1, 0.7])
+    adv = torch.tensor([1.0, 1.0, -1.0, -1.0])
+    factor = torch.tensor([1.0, 2.0, 1.0, 0.5])
+    out = clipped_surrogate(ratio, adv, factor, clip=0.2)
+    # min(r A, clip(r) A): [min(1.5, 1.2), min(0.5, 0.8), min(-1.1, -1.1), min(-0.7, -0.8)]
+    np.testing.assert_allclose(out.numpy(), [1.2, 2 * 0.5, -1.1, 0.5 * -0.8], rtol=1e-6)
+
+
+def test_lambda_rises_above_the_limit_and_falls_to_zero_below_it():
+    lag = LagrangeMultiplier("mappo-l", value=0.78, lr=0.5, gamma=0.99)
+    values = []
+    for _ in range(20):
+        lag.minibatch_step(episode_cost=50.0, limit=25.0, ratio_cost_adv=0.0)
+        values.append(lag.value)
+    assert values[0] == pytest.approx(0.78 + 0.5 * 0.01 * 25)
+    assert all(b > a for a, b in zip(values, values[1:]))
+    for _ in range(200):
+        lag.minibatch_step(episode_cost=0.0, limit=25.0, ratio_cost_adv=0.0)
+    assert lag.value == 0.0
+
+
+def test_pid_lagrangian():
+    lag = LagrangeMultiplier("pid", value=0.0, kp=0.5, ki=0.1, kd=0.0)
+    lag.iteration_step(episode_cost=30.0, limit=20.0)
+    assert lag.value == pytest.approx(0.5 * 10 + 0.1 * 10)
+    lag.iteration_step(episode_cost=30.0, limit=20.0)
+    assert lag.value == pytest.approx(0.5 * 10 + 0.1 * 20)
+    for _ in range(5):
+        lag.iteration_step(episode_cost=0.0, limit=20.0)
+    assert lag.value == 0.0
+    lag.minibatch_step(100.0, 0.0, 1.0)  # the PID rule ignores minibatch steps
+    assert lag.value == 0.0
+
+
+def test_running_norm_matches_numpy():
+    norm = RunningNorm()
+    data = np.random.default_rng(0).normal(3.0, 2.0, 3000)
+    for chunk in np.split(data, 3):
+        norm.update(chunk)
+    assert norm.mean == pytest.approx(data.mean(), rel=1e-3)
+    assert norm.std == pytest.approx(data.std(), rel=1e-3)
+    np.testing.assert_allclose(norm.denormalize(norm.normalize(data)), data)

@@ -1,0 +1,244 @@
+"""The in-process trainer end to end: learning, determinism, resume, run directory, κ,
+and bad configs."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from coordinator.config import ConfigError, load_config
+from coordinator.rundir import TIMING_COLUMNS, RunDir
+from coordinator.trainer import resume_run, start_run
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small(**over):
+    base = {
+        "task": "halfcheetah_2x3",
+        "num_envs": 4,
+        "rollout_length": 200,
+        "episode_length": 200,
+        "steps": 3 * 800,
+        "learner.minibatches": 4,
+    }
+    base.update(over)
+    return load_config(None, base)
+
+
+def deterministic(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def params(runner):
+    return np.concatenate([lrn.parameters_vector() for lrn in runner.learners])
+
+
+def test_learning_beats_a_broken_learner(tmp_path):
+    """scal-mappo-l raises the episode reward above the untrained policy's; with actor lr 0
+    (a learner that cannot learn) the same margin is not reached."""
+
+    def rewards(lr, name):
+        cfg = small(steps=10 * 800, **{"learner.actor_lr": lr, "learner.entropy_coef": 0.0})
+        rows = start_run(cfg, tmp_path / name).run(progress=False)
+        return np.array([r["episode_reward"] for r in rows])
+
+    broken = rewards(0.0, "broken")
+    trained = rewards(1e-3, "trained")
+    untrained = broken.mean()  # the fixed initial policy, over all its episodes
+    margin = 15.0
+    assert trained[-3:].mean() > untrained + margin, (trained, broken)
+    assert broken[-3:].mean() < untrained + margin
+
+
+def test_same_seed_same_numbers(tmp_path):
+    a = start_run(small(steps=1600), tmp_path / "a")
+    b = start_run(small(steps=1600), tmp_path / "b")
+    ra, rb = a.run(progress=False), b.run(progress=False)
+    assert deterministic(ra) == deterministic(rb)
+    assert params(a).tobytes() == params(b).tobytes()
+    c = start_run(small(steps=1600, seed=1), tmp_path / "c")
+    c.run(progress=False)
+    assert params(c).tobytes() != params(a).tobytes()
+
+
+def test_resume_continues_exactly(tmp_path):
+    common = [
+        "--task",
+        "halfcheetah_2x3",
+        "--num-envs",
+        "4",
+        "--rollout-length",
+        "200",
+        "--set",
+        "episode_length=200",
+        "--set",
+        "learner.minibatches=4",
+        "--no-progress",
+    ]
+    cli = [sys.executable, "-m", "coordinator.cli", "train"]
+    subprocess.run(
+        cli + common + ["--steps", "1600", "--run-dir", str(tmp_path / "cut")],
+        check=True,
+        cwd=ROOT,
+        capture_output=True,
+    )
+    out = subprocess.run(
+        cli + ["--resume", str(tmp_path / "cut"), "--steps", "2400", "--no-progress"],
+        check=True,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert "run directory" in out.stdout
+    subprocess.run(
+        cli + common + ["--steps", "2400", "--run-dir", str(tmp_path / "whole")],
+        check=True,
+        cwd=ROOT,
+        capture_output=True,
+    )
+    cut, whole = RunDir(tmp_path / "cut"), RunDir(tmp_path / "whole")
+    assert len(cut.read_metrics()) == 3
+    assert deterministic(cut.read_metrics()) == deterministic(whole.read_metrics())
+    a, b = cut.load_checkpoint(), whole.load_checkpoint()
+    for la, lb in zip(a["runner"]["learners"], b["runner"]["learners"]):
+        for net in ("actor", "critic", "cost_critic"):
+            for key in la[net]:
+                assert torch.equal(la[net][key], lb[net][key]), (net, key)
+        assert la["lagrange"] == lb["lagrange"]
+
+
+def test_run_directory_contents(tmp_path):
+    runner = start_run(small(steps=800), tmp_path / "run")
+    runner.run(progress=False)
+    run = tmp_path / "run"
+    for name in ("config.toml", "metrics.csv", "checkpoint.pt", "curves.png"):
+        assert (run / name).is_file(), name
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    with (run / "metrics.csv").open() as f:
+        header = next(csv.reader(f))
+    for col in (
+        "episode_reward",
+        "episode_cost.0",
+        "lambda.1",
+        "actor_loss.0",
+        "critic_loss.1",
+        "cost_critic_loss.0",
+        "kl.0",
+        "entropy.1",
+        "env_steps_per_s",
+    ):
+        assert col in header, col
+    ckpt = runner.run_dir.load_checkpoint()
+    learner = ckpt["runner"]["learners"][0]
+    for key in (
+        "actor",
+        "actor_opt",
+        "critic_opt",
+        "lagrange",
+        "value_norm",
+        "generator",
+        "np_rng",
+    ):
+        assert key in learner, key
+    assert {"iteration", "order_rng", "runner"} <= set(ckpt) and "env" in ckpt["runner"]
+    # the saved config reproduces the run's config
+    assert load_config(run / "config.toml") == runner.cfg
+
+
+def test_kappa_sets_input_sizes(tmp_path):
+    cfg = small(task="manyagent_ant_6x1", rollout_length=10, steps=40, kappa=1)
+    runner = start_run(cfg, tmp_path / "k1")
+    dims = runner.env.state_dims
+    for i, lrn in enumerate(runner.learners):
+        hood = [j for j in (i - 1, i, i + 1) if 0 <= j < 6]
+        assert lrn.obs_dim == sum(dims[j] for j in hood)
+    mappo = start_run(
+        small(task="manyagent_ant_6x1", rollout_length=10, steps=40, preset="mappo-l"),
+        tmp_path / "mappo",
+    )
+    assert mappo.kappa == 5
+    assert all(lrn.obs_dim == sum(dims) for lrn in mappo.learners)
+    ippo = start_run(
+        small(task="manyagent_ant_6x1", rollout_length=10, steps=40, preset="ippo"),
+        tmp_path / "ippo",
+    )
+    assert [lrn.obs_dim for lrn in ippo.learners] == dims
+
+
+@pytest.mark.parametrize(
+    "over,match",
+    [
+        ({"preset": "mapo"}, "unknown preset 'mapo'; choose one of scal-mappo-l"),
+        ({"kappa": -1}, "kappa must be >= 0"),
+        ({"preset": "mappo-l", "kappa": 2}, "preset mappo-l fixes kappa"),
+        ({"steps": 1000}, r"not a multiple of the rollout .* use e.g. 800"),
+        ({"task": "ant_9x9"}, "ant has configs"),
+        ({"learner.actor_lr": "fast"}, "learner.actor_lr must be a float"),
+        ({"learner.lagrange_rule": "magic"}, "lagrange_rule 'magic' is unknown"),
+        ({"nonsense": 1}, "unknown setting 'nonsense'"),
+    ],
+)
+def test_bad_config_is_a_clear_error(over, match):
+    with pytest.raises(Exception, match=match):
+        small(**over)
+
+
+def test_resume_errors_and_no_overwrite(tmp_path):
+    with pytest.raises(ConfigError, match="cannot resume .*no config.toml"):
+        resume_run(tmp_path / "missing")
+    run = tmp_path / "run"
+    start_run(small(steps=800), run).run(progress=False)
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(ConfigError, match="already holds files; continue it with"):
+        start_run(small(steps=800), run)
+    assert before == {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "coordinator.cli",
+            "train",
+            "--resume",
+            str(run),
+            "--task",
+            "ant_2x4",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "drop --task" in out.stderr
+
+
+def test_cli_progress_bar_and_summary(tmp_path):
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "coordinator.cli",
+            "train",
+            "--task",
+            "halfcheetah_2x3",
+            "--num-envs",
+            "2",
+            "--rollout-length",
+            "50",
+            "--steps",
+            "200",
+            "--set",
+            "learner.minibatches=2",
+            "--run-dir",
+            str(tmp_path / "r"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "step/s" in out.stderr and "reward=" in out.stderr and "cost=" in out.stderr
+    assert "curves" in out.stdout
