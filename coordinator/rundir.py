@@ -24,6 +24,7 @@ TIMING_COLUMNS = ("wall_time_s", "env_steps_per_s")  # the only non-deterministi
 class RunDir:
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        (self.path / "logs").mkdir(parents=True, exist_ok=True)
         self._writer = None
 
     # ---------------------------------------------------------------- life cycle
@@ -37,7 +38,6 @@ class RunDir:
                 f"`safehop train --resume {path}` or choose another --run-dir"
             )
         path.mkdir(parents=True, exist_ok=True)
-        (path / "logs").mkdir(exist_ok=True)
         (path / CONFIG_FILE).write_text(cfg.to_toml())
         return cls(path)
 
@@ -69,6 +69,13 @@ class RunDir:
             if new:
                 writer.writeheader()
             writer.writerow(row)
+        summary = " ".join(
+            f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+            for k, v in row.items()
+            if "." not in k
+        )
+        with (self.path / "logs" / "trainer.log").open("a") as f:
+            f.write(summary + "\n")
         tb = self._tensorboard()
         for key, value in row.items():
             if key != "iteration" and isinstance(value, (int, float)) and math.isfinite(value):

@@ -116,7 +116,7 @@ def test_run_directory_contents(tmp_path):
     runner = start_run(small(steps=800), tmp_path / "run")
     runner.run(progress=False)
     run = tmp_path / "run"
-    for name in ("config.toml", "metrics.csv", "checkpoint.pt", "curves.png"):
+    for name in ("config.toml", "metrics.csv", "checkpoint.pt", "curves.png", "logs/trainer.log"):
         assert (run / name).is_file(), name
     assert list((run / "tb").glob("events.out.tfevents.*"))
     with (run / "metrics.csv").open() as f:
