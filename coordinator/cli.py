@@ -84,7 +84,7 @@ def _parse_set(items: list[str]) -> dict:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from coordinator.trainer import resume_run, start_run
+    from coordinator.runners import resume_run, start_run
 
     if args.resume:
         given = [
@@ -117,6 +117,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "num_envs": args.num_envs,
             "rollout_length": args.rollout_length,
             "transport": args.transport,
+            "endpoint": args.endpoint,
             **_parse_set(args.set),
         }
         cfg = load_config(args.config, overrides)
@@ -132,6 +133,29 @@ def _cmd_train(args: argparse.Namespace) -> int:
         f"{runner.run_dir.path / 'curves.png'}"
     )
     return 0
+
+
+def _cmd_coordinator(args: argparse.Namespace) -> int:
+    from coordinator.rundir import RunDir
+    from coordinator.zenoh_runner import ZenohRunner
+
+    overrides = {"endpoint": args.endpoint, "transport": "zenoh", **_parse_set(args.set)}
+    cfg = load_config(args.config, overrides)
+    runner = ZenohRunner(cfg, RunDir.create(args.run_dir, cfg))
+    print(
+        f"coordinator for run {runner.keys.run} listening on {cfg.endpoint}; start "
+        f"`safehop sim` and {runner.task.n_agents} x `safehop node` with --connect "
+        f"{cfg.endpoint} --run {runner.keys.run}",
+        flush=True,
+    )
+    runner.run(progress=not args.no_progress)
+    return 0
+
+
+def _cmd_process(args: argparse.Namespace) -> int:
+    from coordinator.process import run_process
+
+    return run_process(args)
 
 
 def _default_run_dir(cfg) -> str:
@@ -160,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--num-envs", type=int)
     p.add_argument("--rollout-length", type=int)
-    p.add_argument("--transport", default=None, help="inproc")
+    p.add_argument("--transport", default=None, help="zenoh (default: local cluster) or inproc")
+    p.add_argument("--endpoint", help="the coordinator's router endpoint, tcp/HOST:PORT")
     p.add_argument("--run-dir")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR exactly")
     p.add_argument(
@@ -172,6 +197,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser(
+        "coordinator",
+        help="a coordinator (embedded router) for processes "
+        "started by hand with `safehop sim` and `safehop node`",
+    )
+    p.add_argument("--config", help="TOML file with run settings")
+    p.add_argument("--run-dir", required=True)
+    p.add_argument("--endpoint", help="listen on tcp/HOST:PORT (default tcp/127.0.0.1:7447)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_coordinator)
+    for name, helptext in (("sim", "the simulator process"), ("node", "one learner process")):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("--connect", required=True, help="the coordinator, tcp/HOST:PORT")
+        p.add_argument("--run", required=True, help="the run id (the run directory's name)")
+        if name == "node":
+            p.add_argument("--agent", type=int, required=True)
+            p.add_argument("--save-dir", help="write this learner's state here every iteration")
+        p.set_defaults(func=_cmd_process, role=name)
     return parser
 
 

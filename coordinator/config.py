@@ -12,7 +12,7 @@ from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS
 from simulator.tasks import make_task
 
-TRANSPORTS = ("inproc",)
+TRANSPORTS = ("zenoh", "inproc")
 ORDERS = ("random", "fixed")
 SCHEMES = ("sequential", "simultaneous")
 FACTOR_SCOPES = ("all", "kappa")
@@ -57,7 +57,11 @@ class RunConfig:
     episode_length: int | None = None  # None: the task's 1000
     order: str = "random"
     factor_scope: str = "all"  # "kappa": compound only κ-hop predecessors' ratios
-    transport: str = "inproc"
+    transport: str = "zenoh"
+    endpoint: str = "tcp/127.0.0.1:7447"  # the coordinator's embedded router
+    startup_timeout_s: float = 60.0  # every process must be alive by then
+    step_timeout_s: float = 30.0  # the simulator's wait for the actions of one step
+    train_timeout_s: float = 600.0  # waits that span a training phase
     torch_threads: int = 1
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
@@ -119,6 +123,14 @@ class RunConfig:
                 f"rollout_length = {self.steps_per_iteration}); use e.g. "
                 f"{max(1, round(self.steps / self.steps_per_iteration)) * self.steps_per_iteration}"
             )
+        for name in ("startup_timeout_s", "step_timeout_s", "train_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.transport == "zenoh" and self.factor_scope != "all":
+            raise ConfigError(
+                "factor_scope 'kappa' is in-process only for now; use "
+                "transport inproc or factor_scope all"
+            )
         try:
             self.learner.validate()
         except ValueError as err:
@@ -155,16 +167,25 @@ def _apply(target, values: dict, where: str):
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> RunConfig:
     """Defaults, then the TOML file, then overrides (``learner.x`` keys reach the learner)."""
-    cfg = RunConfig()
-    data: dict = {}
+    text = None
     if path is not None:
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"config file {path} does not exist")
+        text = path.read_text()
+    return config_from_toml(text, overrides, where=str(path))
+
+
+def config_from_toml(
+    text: str | None, overrides: dict | None = None, where: str = "config"
+) -> RunConfig:
+    cfg = RunConfig()
+    data: dict = {}
+    if text is not None:
         try:
-            data = tomllib.loads(path.read_text())
+            data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+            raise ConfigError(f"{where} is not valid TOML: {err}") from None
     merged = {k: v for k, v in data.items() if k != "learner"}
     learner = dict(data.get("learner", {}))
     for key, value in (overrides or {}).items():

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -112,6 +110,29 @@ class BaseRunner:
         return rows
 
 
+def episode_stats(returns: list[float], costs: list[list[float]]) -> dict:
+    """The rollout part of a metrics row: episodes that ended, their reward and cost."""
+    nan = float("nan")
+    stats = {
+        "episodes": len(returns),
+        "episode_reward": float(np.mean(returns)) if returns else nan,
+    }
+    for i, c in enumerate(costs):
+        stats[f"episode_cost.{i}"] = float(np.mean(c)) if c else nan
+    per_agent = [stats[f"episode_cost.{i}"] for i in range(len(costs))]
+    stats["episode_cost_mean"] = float(np.mean(per_agent)) if returns else nan
+    return stats
+
+
+def train_stats(order: list[int], per_agent: dict[int, dict]) -> dict:
+    """The training part of a metrics row: the order, then every agent's losses and λ."""
+    stats: dict = {"order": " ".join(map(str, order))}
+    for i in sorted(per_agent):
+        for key, value in per_agent[i].items():
+            stats[f"{key}.{i}"] = value
+    return stats
+
+
 def _fmt(x: float) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:.2f}"
 
@@ -169,19 +190,10 @@ class InprocRunner(BaseRunner):
         last = self._inputs(self.states)
         for lrn, x in zip(self.learners, last):
             lrn.prepare(x)
-        stats = {
-            "episodes": len(returns),
-            "episode_reward": float(np.mean(returns)) if returns else float("nan"),
-        }
-        for i, c in enumerate(costs):
-            stats[f"episode_cost.{i}"] = float(np.mean(c)) if c else float("nan")
-        per_agent = [stats[f"episode_cost.{i}"] for i in range(len(costs))]
-        stats["episode_cost_mean"] = float(np.mean(per_agent)) if returns else float("nan")
-        return stats
+        return episode_stats(returns, costs)
 
     def train(self) -> dict:
         order = self.draw_order()
-        stats: dict = {"order": " ".join(map(str, order))}
         per_agent: dict[int, dict] = {}
         for i, lrn in enumerate(self.learners):
             per_agent[i] = lrn.update_critics()
@@ -192,11 +204,9 @@ class InprocRunner(BaseRunner):
             ratio, actor_stats = self.learners[i].update_actor(factor)
             ratios[i] = ratio
             per_agent[i].update(actor_stats)
-        for i in range(len(self.learners)):
-            for key, value in per_agent[i].items():
-                stats[f"{key}.{i}"] = value
-            self.learners[i].finish_iteration()
-        return stats
+        for lrn in self.learners:
+            lrn.finish_iteration()
+        return train_stats(order, per_agent)
 
     def _factor(self, agent: int, ratios: dict[int, np.ndarray]) -> np.ndarray | None:
         """M for ``agent``: the product of its predecessors' ratios (all of them, or only those
@@ -217,21 +227,3 @@ class InprocRunner(BaseRunner):
         self.states = self.env.states()
         for lrn, s in zip(self.learners, state["learners"]):
             lrn.load_state_dict(s)
-
-
-RUNNERS: dict[str, type[BaseRunner]] = {"inproc": InprocRunner}
-
-
-def start_run(cfg: RunConfig, run_dir: str | Path) -> BaseRunner:
-    return RUNNERS[cfg.transport](cfg, RunDir.create(run_dir, cfg))
-
-
-def resume_run(run_dir: str | Path, steps: int | None = None) -> BaseRunner:
-    rd, cfg = RunDir.open_existing(run_dir)
-    if steps is not None:
-        cfg = replace(cfg, steps=steps).validate()
-    runner = RUNNERS[cfg.transport](cfg, rd)
-    state = rd.load_checkpoint()
-    runner.restore(state)
-    rd.truncate_metrics(runner.iteration)
-    return runner

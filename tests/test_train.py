@@ -12,7 +12,7 @@ import torch
 
 from coordinator.config import ConfigError, load_config
 from coordinator.rundir import TIMING_COLUMNS, RunDir
-from coordinator.trainer import resume_run, start_run
+from coordinator.runners import resume_run, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
 

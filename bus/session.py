@@ -1,0 +1,165 @@
+"""Zenoh sessions for safehop processes: router (the coordinator) or client (everyone else),
+exact-key publishers and subscribers feeding one inbox, liveliness, counted traffic."""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from bus.codec import CodecError, decode, encode
+from bus.keys import KeySpace
+from bus.traffic import Traffic
+
+log = logging.getLogger("safehop.bus")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def make_config(mode: str, endpoint: str, admin: bool = False) -> zenoh.Config:
+    if mode not in ("router", "client"):
+        raise ValueError(f"zenoh mode must be router or client, not {mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "router":
+        conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        if admin:
+            conf.insert_json5(
+                "adminspace", '{"enabled": true, "permissions": {"read": true, "write": false}}'
+            )
+    else:
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("connect/timeout_ms", "30000")
+    return conf
+
+
+class Bus:
+    """One process's view of the bus. Received samples land in ``inbox`` as raw bytes and
+    are decoded by the consumer (``recv``), so a Zenoh callback never does real work."""
+
+    def __init__(
+        self, keys: KeySpace, mode: str, endpoint: str = DEFAULT_ENDPOINT, admin: bool = False
+    ):
+        self.keys, self.mode, self.endpoint = keys, mode, endpoint
+        try:
+            self.session = zenoh.open(make_config(mode, endpoint, admin))
+        except zenoh.ZError as err:
+            raise ConnectionError(
+                f"cannot open a zenoh {mode} session on {endpoint}: {err}"
+            ) from None
+        self.traffic = Traffic()
+        self.inbox: queue.Queue = queue.Queue()
+        self.rejected = 0
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list = []
+
+    @property
+    def zid(self) -> str:
+        return str(self.session.zid())
+
+    # ---------------------------------------------------------------- data
+
+    def put(self, key: str, message: dict) -> int:
+        payload = encode(message)
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key)
+        pub.put(payload)
+        kind, peer = self.keys.parse(key)
+        self.traffic.count("out", kind, peer, len(payload))
+        return len(payload)
+
+    def subscribe(self, key: str) -> None:
+        """Exact-key subscription (never a wildcard for limited data: the router ACL and
+        the admin space can then see exactly what a process listens to)."""
+        kind, peer = self.keys.parse(key)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            payload = sample.payload.to_bytes()
+            self.traffic.count("in", kind, peer, len(payload))
+            self.inbox.put((kind, peer, str(sample.key_expr), payload))
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def recv(self, timeout: float) -> tuple[str, str, dict]:
+        """Next decoded message (kind, peer, body); malformed ones are dropped and counted."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError
+            try:
+                kind, peer, key, payload = self.inbox.get(timeout=left)
+            except queue.Empty:
+                raise TimeoutError from None
+            try:
+                return kind, peer, decode(payload)
+            except CodecError as err:
+                self.rejected += 1
+                log.warning("dropped a malformed message on %s: %s", key, err)
+
+    # ---------------------------------------------------------------- control
+
+    def declare_alive(self, role: str, ident: int | str) -> None:
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(role, ident)))
+
+    def watch_alive(self, on_change: Callable[[str, str, bool], None]) -> None:
+        """Calls on_change(role, id, alive) for every liveliness token of this run."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            parts = str(sample.key_expr).split("/")
+            on_change(parts[-2], parts[-1], sample.kind == zenoh.SampleKind.PUT)
+
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(
+                self.keys.alive_all, on_sample, history=True
+            )
+        )
+
+    def serve(self, key: str, reply: Callable[[], bytes]) -> None:
+        def on_query(query: zenoh.Query) -> None:
+            query.reply(key, reply())
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def fetch(self, key: str, timeout: float) -> bytes:
+        """Ask the queryable on ``key`` until it answers or ``timeout`` passes."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for reply in self.session.get(key, timeout=2.0):
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+            time.sleep(0.2)
+        raise TimeoutError(
+            f"nobody answered on {key} within {timeout:.0f} s (is the "
+            f"coordinator up at {self.endpoint}?)"
+        )
+
+    def admin_subscribers(self) -> dict[str, list[str]]:
+        """Router only: key -> client zids subscribed to it, from the router's admin space."""
+        out: dict[str, list[str]] = {}
+        prefix = f"@/{self.zid}/router/subscriber/"
+        for reply in self.session.get(prefix + "**"):
+            if reply.ok is not None:
+                key = str(reply.ok.key_expr).removeprefix(prefix)
+                out[key] = json.loads(reply.ok.payload.to_bytes()).get("clients", [])
+        return out
+
+    def close(self) -> None:
+        for d in self._declared:
+            try:
+                d.undeclare()
+            except Exception:  # already gone with a closing session
+                pass
+        self._declared.clear()
+        self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

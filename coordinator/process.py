@@ -1,0 +1,73 @@
+"""Entry point of the simulator and node processes: connect to the coordinator, fetch the
+run's config from it, and run the role. Works the same on this host or another."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from bus.keys import KeySpace
+from bus.session import Bus
+from coordinator.config import config_from_toml
+from simulator.catalog import task_info
+from simulator.graph import make_graph
+from simulator.tasks import make_task
+
+CONFIG_FETCH_TIMEOUT_S = 60.0
+
+
+def _terminate(signum, frame):  # turn SIGTERM into a normal exit so sessions close
+    raise SystemExit(f"terminated by signal {signum}")
+
+
+def run_process(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    signal.signal(signal.SIGTERM, _terminate)
+    keys = KeySpace(args.run)
+    name = "simulator" if args.role == "sim" else f"node {args.agent}"
+    try:
+        with Bus(keys, "client", args.connect) as bus:
+            cfg = config_from_toml(
+                bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
+                where=f"config of run {args.run}",
+            )
+            print(
+                f"{name}: run {args.run}, task {cfg.task}, connected to {args.connect}", flush=True
+            )
+            if args.role == "sim":
+                from simulator.process import run_simulator
+
+                run_simulator(bus, cfg, wait_start=cfg.startup_timeout_s)
+            else:
+                _node(bus, cfg, args)
+    except (TimeoutError, ConnectionError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        return 1
+    print(f"{name}: finished", flush=True)
+    return 0
+
+
+def _node(bus: Bus, cfg, args: argparse.Namespace) -> None:
+    from node.process import run_node
+
+    task = make_task(cfg.task)
+    if not 0 <= args.agent < task.n_agents:
+        raise ValueError(f"--agent {args.agent}: {task.name} has agents 0..{task.n_agents - 1}")
+    graph = make_graph(task, cfg.graph)
+    hood = graph.neighbourhood(args.agent, cfg.resolved_kappa(graph.diameter))
+    info = task_info(task.name)
+    save_dir = Path(args.save_dir) if args.save_dir else None
+    run_node(
+        bus,
+        args.agent,
+        cfg,
+        hood,
+        info["state_dims"],
+        info["action_dims"][args.agent],
+        cfg.episode_length or task.episode_length,
+        cfg.preset_spec.scheme == "sequential",
+        save_dir,
+    )

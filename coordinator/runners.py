@@ -1,0 +1,32 @@
+"""The runner registry, by transport, and starting or resuming a run."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+from coordinator.config import ConfigError, RunConfig
+from coordinator.rundir import RunDir
+from coordinator.trainer import BaseRunner, InprocRunner
+from coordinator.zenoh_runner import LocalClusterRunner
+
+RUNNERS: dict[str, type[BaseRunner]] = {"inproc": InprocRunner, "zenoh": LocalClusterRunner}
+
+
+def start_run(cfg: RunConfig, run_dir: str | Path) -> BaseRunner:
+    return RUNNERS[cfg.transport](cfg, RunDir.create(run_dir, cfg))
+
+
+def resume_run(run_dir: str | Path, steps: int | None = None) -> BaseRunner:
+    rd, cfg = RunDir.open_existing(run_dir)
+    if cfg.transport != "inproc":
+        raise ConfigError(
+            f"cannot resume {run_dir}: resuming a {cfg.transport} run comes with "
+            "crash recovery (not built yet); only inproc runs resume today"
+        )
+    if steps is not None:
+        cfg = replace(cfg, steps=steps).validate()
+    runner = RUNNERS[cfg.transport](cfg, rd)
+    runner.restore(rd.load_checkpoint())
+    rd.truncate_metrics(runner.iteration)
+    return runner

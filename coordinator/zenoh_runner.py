@@ -1,0 +1,229 @@
+"""The coordinator of a Zenoh cluster: embeds the router, hands out the config, starts the
+run when every process is alive, draws the agent order, starts the update token, and
+gathers metrics and traffic. Same base loop as the in-process runner."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import threading
+import time
+
+from bus.keys import COORDINATOR, SIMULATOR, KeySpace, run_id_from
+from bus.session import Bus
+from coordinator.cluster import LocalCluster
+from coordinator.config import RunConfig
+from coordinator.rundir import RunDir
+from coordinator.trainer import BaseRunner, episode_stats, train_stats
+
+log = logging.getLogger("safehop.coordinator")
+TRAFFIC_FILE = "traffic.csv"
+SUBSCRIPTIONS_FILE = "subscriptions.json"
+
+
+class ProcessLost(RuntimeError):
+    pass
+
+
+class ZenohRunner(BaseRunner):
+    def __init__(self, cfg: RunConfig, run_dir: RunDir, run_id: str | None = None):
+        super().__init__(cfg, run_dir)
+        self.keys = KeySpace(run_id or run_id_from(run_dir.path.name))
+        self.bus = Bus(self.keys, "router", cfg.endpoint, admin=True)
+        self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
+        self.alive: set[str] = set()
+        self.lost: list[str] = []
+        self._alive_lock = threading.Lock()
+        self.bus.watch_alive(self._on_alive)
+        n = self.task.n_agents
+        for key in [self.keys.report(SIMULATOR), self.keys.token(COORDINATOR)] + [
+            self.keys.report(i) for i in range(n)
+        ]:
+            self.bus.subscribe(key)
+        self.cluster: LocalCluster | None = None
+        self.started = False
+        self.node_zids: dict[int, str] = {}
+        self._stash: list[tuple[str, str, dict]] = []
+
+    # -------------------------------------------------------------- processes
+
+    @property
+    def expected(self) -> list[str]:
+        return [f"{SIMULATOR}/0"] + [f"node/{i}" for i in range(self.task.n_agents)]
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        name = f"{role}/{ident}"
+        with self._alive_lock:
+            if alive:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+                if self.started:
+                    self.lost.append(name)
+
+    def launch_local(self) -> None:
+        """Start the simulator and every node as child processes (the local cluster)."""
+        self.cluster = LocalCluster(self.run_dir.path / "logs")
+        common = ["--connect", self.cfg.endpoint, "--run", self.keys.run]
+        self.cluster.spawn("sim", ["sim", *common])
+        nodes = self.run_dir.path / "nodes"
+        nodes.mkdir(exist_ok=True)
+        for i in range(self.task.n_agents):
+            self.cluster.spawn(
+                f"node_{i}", ["node", "--agent", str(i), *common, "--save-dir", str(nodes)]
+            )
+
+    def wait_for_processes(self) -> None:
+        deadline = time.monotonic() + self.cfg.startup_timeout_s
+        while True:
+            self._check()
+            with self._alive_lock:
+                missing = [e for e in self.expected if e not in self.alive]
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                names = ", ".join(
+                    f"{m} (liveliness key {self.keys.alive(*m.split('/'))})" for m in missing
+                )
+                raise TimeoutError(
+                    f"coordinator: {names} never appeared within {self.cfg.startup_timeout_s:.0f} s"
+                )
+            time.sleep(0.05)
+        time.sleep(0.2)  # let the subscriptions that preceded the tokens settle in the router
+        self.started = True
+        self.bus.put(self.keys.ctl("start"), {"run": self.keys.run})
+
+    def _check(self) -> None:
+        if self.cluster is not None:
+            self.cluster.check()
+        with self._alive_lock:
+            if self.lost:
+                raise ProcessLost(
+                    f"coordinator: lost {', '.join(self.lost)} (its liveliness "
+                    "token vanished: the process died or hung)"
+                )
+
+    def _wait(self, want, what: str, timeout: float) -> tuple[str, str, dict]:
+        """Next message satisfying ``want``; others are kept for later waits."""
+        for k, item in enumerate(self._stash):
+            if want(*item):
+                return self._stash.pop(k)
+        deadline = time.monotonic() + timeout
+        while True:
+            self._check()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"coordinator: no {what} within {timeout:.0f} s")
+            try:
+                item = self.bus.recv(0.2)
+            except TimeoutError:
+                continue
+            if want(*item):
+                return item
+            self._stash.append(item)
+
+    # -------------------------------------------------------------- the loop
+
+    def collect(self) -> dict:
+        k = self.iteration + 1
+        timeout = self.cfg.train_timeout_s + self.cfg.rollout_length * self.cfg.step_timeout_s
+        _, _, report = self._wait(
+            lambda kind, peer, m: (
+                kind == "report" and peer == SIMULATOR and m.get("iteration") == k
+            ),
+            f"rollout report {k} from the simulator",
+            timeout,
+        )
+        self._traffic = {SIMULATOR: report["traffic"]}
+        return episode_stats(report["returns"], report["costs"])
+
+    def train(self) -> dict:
+        k, n = self.iteration + 1, self.task.n_agents
+        order = self.draw_order()
+        self.bus.put(
+            self.keys.token(order[0]),
+            {"iteration": k, "order": order, "position": 0, "factor": None},
+        )
+        timeout = self.cfg.train_timeout_s
+        self._wait(
+            lambda kind, peer, m: (
+                kind == "token" and peer == COORDINATOR and m.get("iteration") == k
+            ),
+            f"the update token of iteration {k} back",
+            timeout,
+        )
+        per_agent = {}
+        for i in range(n):
+            _, _, report = self._wait(
+                lambda kind, peer, m, i=i: (
+                    kind == "report" and peer == str(i) and m.get("iteration") == k
+                ),
+                f"iteration {k} report of node {i}",
+                timeout,
+            )
+            per_agent[i] = report["stats"]
+            self.node_zids[i] = report["zid"]
+            self._traffic[f"node_{i}"] = report["traffic"]
+        self._traffic[COORDINATOR] = self.bus.traffic.snapshot()
+        self._write_traffic(k)
+        if k == 1:
+            self._write_subscriptions()
+        return train_stats(order, per_agent)
+
+    def _write_traffic(self, iteration: int) -> None:
+        path = self.run_dir.path / TRAFFIC_FILE
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(
+                    ["iteration", "process", "direction", "kind", "peer", "messages", "bytes"]
+                )
+            for proc, rows in self._traffic.items():
+                for direction, kind, peer, msgs, nbytes in rows:
+                    w.writerow([iteration, proc, direction, kind, peer, msgs, nbytes])
+
+    def _write_subscriptions(self) -> None:
+        """What the router itself says each node subscribed to (its admin space)."""
+        by_zid = {z: i for i, z in self.node_zids.items()}
+        subs: dict[str, list[str]] = {f"node_{i}": [] for i in self.node_zids}
+        for key, clients in self.bus.admin_subscribers().items():
+            for zid in clients:
+                if zid in by_zid:
+                    subs[f"node_{by_zid[zid]}"].append(key)
+        out = {k: sorted(v) for k, v in subs.items()}
+        (self.run_dir.path / SUBSCRIPTIONS_FILE).write_text(json.dumps(out, indent=2))
+
+    def runner_state(self) -> dict:
+        return {"node_zids": dict(self.node_zids)}  # learners checkpoint in their own process
+
+    def load_runner_state(self, state: dict) -> None:
+        raise NotImplementedError("resuming a zenoh run is not supported yet")
+
+    def run(self, progress: bool = True) -> list[dict]:
+        try:
+            self.wait_for_processes()
+            rows = super().run(progress)
+            self.bus.put(self.keys.ctl("stop"), {"run": self.keys.run})
+            if self.cluster is not None:
+                self.cluster.wait(timeout=10.0)
+            return rows
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        if self.cluster is not None:
+            self.cluster.stop()
+        self.bus.close()
+
+
+class LocalClusterRunner(ZenohRunner):
+    """`safehop train`: the coordinator plus its own simulator and node child processes."""
+
+    def run(self, progress: bool = True) -> list[dict]:
+        try:
+            self.launch_local()
+        except BaseException:
+            self.shutdown()
+            raise
+        return super().run(progress)
