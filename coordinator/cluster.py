@@ -3,6 +3,7 @@ coordinator, each with its own log file; none outlives the coordinator."""
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import signal
 import subprocess
@@ -13,10 +14,8 @@ PR_SET_PDEATHSIG = 1
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
+    with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
 
 
 class ChildFailed(RuntimeError):
@@ -52,10 +51,8 @@ class LocalCluster:
 
     def wait(self, timeout: float) -> None:
         for proc in self.children.values():
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                pass
 
     def stop(self, grace: float = 5.0) -> None:
         for proc in self.children.values():
