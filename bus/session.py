@@ -3,6 +3,7 @@ exact-key publishers and subscribers feeding one inbox, liveliness, counted traf
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -151,10 +152,8 @@ class Bus:
 
     def close(self) -> None:
         for d in self._declared:
-            try:
+            with contextlib.suppress(Exception):  # already gone with a closing session
                 d.undeclare()
-            except Exception:  # already gone with a closing session
-                pass
         self._declared.clear()
         self.session.close()
 
