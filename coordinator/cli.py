@@ -158,6 +158,22 @@ def _cmd_process(args: argparse.Namespace) -> int:
     return run_process(args)
 
 
+def _cmd_traffic(args: argparse.Namespace) -> int:
+    from coordinator.traffic import format_report, plot_bytes_vs_kappa, traffic_report
+
+    try:
+        reports = [traffic_report(d) for d in args.run_dirs]
+    except FileNotFoundError as err:
+        raise ConfigError(str(err)) from None
+    if args.json:
+        print(json.dumps(reports if len(reports) > 1 else reports[0], indent=2))
+    else:
+        print("\n\n".join(format_report(r) for r in reports))
+    if args.plot:
+        print(f"plot: {plot_bytes_vs_kappa(reports, args.plot)}", file=sys.stderr)
+    return 0 if all(a["matches_model"] for r in reports for a in r["agents"]) else 1
+
+
 def _default_run_dir(cfg) -> str:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return f"runs/{cfg.task}-{cfg.preset}-s{cfg.seed}-{stamp}"
@@ -209,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_coordinator)
+    p = sub.add_parser("traffic", help="measured traffic per agent against the model")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", metavar="PNG", help="bytes per agent per step against kappa")
+    p.set_defaults(func=_cmd_traffic)
     for name, helptext in (("sim", "the simulator process"), ("node", "one learner process")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--connect", required=True, help="the coordinator, tcp/HOST:PORT")
@@ -227,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     except (TaskError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except (TimeoutError, ConnectionError, RuntimeError) as err:  # a cluster that failed
+        print(f"error: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,0 +1,128 @@
+"""`safehop traffic`: measured messages and bytes per agent next to the analytic model.
+
+Model, per node i over K iterations of T steps: state messages in = |N_i^κ| per step (plus
+the initial state of the run: |N_i^κ|·(K·T + 1) in all), 1 action out per step, 1 token in
+and 1 token out per iteration. Bytes are payload bytes, codec framing included.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from pathlib import Path
+
+from coordinator.config import load_config
+from coordinator.rundir import CONFIG_FILE
+from coordinator.zenoh_runner import TRAFFIC_FILE
+from simulator.graph import make_graph
+from simulator.tasks import make_task
+
+
+def traffic_report(run_dir: str | Path) -> dict:
+    run_dir = Path(run_dir)
+    path = run_dir / TRAFFIC_FILE
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path} does not exist: only zenoh runs count traffic "
+            "(`safehop train --transport zenoh`)"
+        )
+    cfg = load_config(run_dir / CONFIG_FILE)
+    task = make_task(cfg.task)
+    graph = make_graph(task, cfg.graph)
+    kappa = cfg.resolved_kappa(graph.diameter)
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    iterations = max(int(r["iteration"]) for r in rows)
+    steps = iterations * cfg.rollout_length
+    totals: dict[tuple, list[int]] = defaultdict(lambda: [0, 0])
+    for r in rows:
+        if int(r["iteration"]) == iterations:  # counters are cumulative
+            key = (r["process"], r["direction"], r["kind"])
+            totals[key][0] += int(r["messages"])
+            totals[key][1] += int(r["bytes"])
+    agents = []
+    for i in range(task.n_agents):
+        proc = f"node_{i}"
+        hood = graph.neighbourhood(i, kappa)
+
+        def get(direction: str, kind: str, proc: str = proc) -> list[int]:
+            return totals.get((proc, direction, kind), [0, 0])
+
+        state_in, action_out = get("in", "state"), get("out", "action")
+        token_in, token_out = get("in", "token"), get("out", "token")
+        agents.append(
+            {
+                "agent": i,
+                "neighbourhood": list(hood),
+                "state_msgs_in": state_in[0],
+                "state_msgs_in_model": len(hood) * (steps + 1),
+                "state_msgs_in_per_step": state_in[0] / (steps + 1),
+                "state_bytes_in_per_step": state_in[1] / (steps + 1),
+                "action_msgs_out": action_out[0],
+                "action_msgs_out_model": steps,
+                "action_bytes_out_per_step": action_out[1] / steps,
+                "token_msgs_in_per_iteration": token_in[0] / iterations,
+                "token_msgs_out_per_iteration": token_out[0] / iterations,
+                "token_bytes_out_per_iteration": token_out[1] / iterations,
+                "bytes_in_per_step": state_in[1] / (steps + 1) + token_in[1] / steps,
+            }
+        )
+    for a in agents:
+        a["matches_model"] = (
+            a["state_msgs_in"] == a["state_msgs_in_model"]
+            and a["action_msgs_out"] == a["action_msgs_out_model"]
+            and a["token_msgs_in_per_iteration"] == 1
+            and a["token_msgs_out_per_iteration"] == 1
+        )
+    return {
+        "run": str(run_dir),
+        "task": task.name,
+        "kappa": kappa,
+        "iterations": iterations,
+        "control_steps": steps,
+        "num_envs": cfg.num_envs,
+        "agents": agents,
+    }
+
+
+def format_report(rep: dict) -> str:
+    lines = [
+        f"{rep['run']}: {rep['task']}, kappa {rep['kappa']}, {rep['iterations']} "
+        f"iterations x {rep['control_steps'] // rep['iterations']} steps, B = {rep['num_envs']}",
+        f"{'agent':>5} {'|N|':>4} {'state in/step':>13} {'model':>6} {'B in/step':>10} "
+        f"{'act out/step':>12} {'B out/step':>10} {'tok in/it':>9} {'tok out/it':>10} ok",
+    ]
+    for a in rep["agents"]:
+        lines.append(
+            f"{a['agent']:>5} {len(a['neighbourhood']):>4} {a['state_msgs_in_per_step']:>13.3f} "
+            f"{len(a['neighbourhood']):>6} {a['state_bytes_in_per_step']:>10.0f} "
+            f"{a['action_msgs_out'] / rep['control_steps']:>12.3f} {a['action_bytes_out_per_step']:>10.0f} "
+            f"{a['token_msgs_in_per_iteration']:>9.2f} {a['token_msgs_out_per_iteration']:>10.2f} "
+            f"{'yes' if a['matches_model'] else 'NO'}"
+        )
+    lines.append(
+        "state in/step counts the run's initial state too: exactly |N|·(steps + 1) messages in all"
+    )
+    return "\n".join(lines)
+
+
+def plot_bytes_vs_kappa(reports: list[dict], out: str | Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    by_task: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    for rep in reports:
+        mean = sum(a["bytes_in_per_step"] for a in rep["agents"]) / len(rep["agents"])
+        by_task[rep["task"]].append((rep["kappa"], mean))
+    for task, pts in by_task.items():
+        pts.sort()
+        ax.plot([k for k, _ in pts], [b for _, b in pts], marker="o", label=task)
+    ax.set(xlabel="κ", ylabel="bytes received per agent per step", title="traffic against κ")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return Path(out)

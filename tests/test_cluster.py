@@ -1,0 +1,222 @@
+"""The Zenoh cluster with real OS processes on loopback: equivalence with the in-process
+trainer, exact message counts (our counters and the router's admin space), process life
+cycle, and a node that never appears."""
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from coordinator.config import load_config
+from coordinator.rundir import TIMING_COLUMNS, RunDir
+from coordinator.runners import start_run
+from coordinator.traffic import traffic_report
+from simulator.graph import make_graph
+from simulator.tasks import make_task
+from tests.cluster_util import ROOT, free_endpoint, kill_all, processes_of_run
+
+CLI = [sys.executable, "-m", "coordinator.cli"]
+
+
+def cfg(transport, **over):
+    base = {
+        "transport": transport,
+        "task": "halfcheetah_2x3",
+        "num_envs": 4,
+        "rollout_length": 200,
+        "episode_length": 200,
+        "steps": 1600,
+        "learner.minibatches": 4,
+        "endpoint": free_endpoint(),
+        "startup_timeout_s": 90.0,
+    }
+    base.update(over)
+    return load_config(None, base)
+
+
+def deterministic(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def test_zenoh_cluster_equals_inproc_bitwise(tmp_path):
+    start_run(cfg("zenoh"), tmp_path / "zenoh").run(progress=False)
+    start_run(cfg("inproc"), tmp_path / "inproc").run(progress=False)
+    z, i = RunDir(tmp_path / "zenoh"), RunDir(tmp_path / "inproc")
+    assert len(z.read_metrics()) == 2
+    assert deterministic(z.read_metrics()) == deterministic(i.read_metrics())
+    learners = i.load_checkpoint()["runner"]["learners"]
+    for agent, ref in enumerate(learners):
+        got = torch.load(tmp_path / "zenoh" / "nodes" / f"agent_{agent}.pt", weights_only=False)
+        for net in ("actor", "critic", "cost_critic"):
+            for k in ref[net]:
+                assert torch.equal(got[net][k], ref[net][k]), (agent, net, k)
+        assert got["lagrange"] == ref["lagrange"]
+    for name in ("sim.log", "node_0.log", "node_1.log", "trainer.log"):
+        assert (tmp_path / "zenoh" / "logs" / name).is_file()
+
+
+@pytest.mark.parametrize("kappa", [0, 1, 2, 5])
+def test_state_messages_per_step_equal_the_neighbourhood(tmp_path, kappa):
+    over = {"task": "manyagent_ant_6x1", "num_envs": 2, "rollout_length": 10, "steps": 40}
+    over.update({"kappa": kappa} if kappa < 5 else {"preset": "mappo-l"})
+    run = tmp_path / f"k{kappa}"
+    start_run(cfg("zenoh", **over), run).run(progress=False)
+    rep = traffic_report(run)
+    graph = make_graph(make_task("manyagent_ant_6x1"))
+    assert rep["kappa"] == kappa and rep["control_steps"] == 20  # 40 env steps = 2 x 2 x 10
+    for a in rep["agents"]:
+        hood = graph.neighbourhood(a["agent"], kappa)
+        assert a["neighbourhood"] == list(hood)
+        assert a["state_msgs_in"] == len(hood) * (20 + 1)  # one per step, plus the first state
+        assert a["action_msgs_out"] == 20
+        assert a["token_msgs_in_per_iteration"] == a["token_msgs_out_per_iteration"] == 1
+        assert a["matches_model"]
+    # independent of our counters: what the router says each node subscribed to
+    subs = json.loads((run / "subscriptions.json").read_text())
+    prefix = f"safehop/{run.name}"
+    for i in range(6):
+        state_keys = [k for k in subs[f"node_{i}"] if "/state/" in k]
+        assert sorted(state_keys) == sorted(
+            f"{prefix}/state/{j}" for j in graph.neighbourhood(i, kappa)
+        ), (i, subs)
+        assert f"{prefix}/token/{i}" in subs[f"node_{i}"]
+    out = subprocess.run(
+        CLI + ["traffic", str(run), "--json"], cwd=ROOT, capture_output=True, text=True
+    )
+    assert out.returncode == 0 and json.loads(out.stdout)["agents"][0]["matches_model"]
+
+
+def _train_cmd(run_dir, endpoint, steps):
+    return CLI + [
+        "train",
+        "--task",
+        "manyagent_ant_6x1",
+        "--num-envs",
+        "2",
+        "--rollout-length",
+        "20",
+        "--steps",
+        str(steps),
+        "--endpoint",
+        endpoint,
+        "--set",
+        "learner.minibatches=2",
+        "--set",
+        "learner.epochs=1",
+        "--run-dir",
+        str(run_dir),
+    ]
+
+
+def test_six_agents_through_safehop_train_with_eight_processes(tmp_path):
+    run = tmp_path / "six"
+    proc = subprocess.Popen(
+        _train_cmd(run, free_endpoint(), 120),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    seen = 0
+    while proc.poll() is None:
+        seen = max(seen, len(processes_of_run(run.name)))
+        time.sleep(0.2)
+    out, err = proc.communicate()
+    assert proc.returncode == 0, err[-2000:]
+    assert seen == 8  # safehop train (the coordinator), the simulator, six nodes
+    assert processes_of_run(run.name) == []
+    assert len(RunDir(run).read_metrics()) == 3
+    assert (run / "curves.png").is_file() and (run / "traffic.csv").is_file()
+
+
+def test_sigint_mid_rollout_leaves_no_process(tmp_path):
+    run = tmp_path / "interrupted"
+    proc = subprocess.Popen(
+        _train_cmd(run, free_endpoint(), 4000),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while (
+            not (run / "logs" / "node_5.log").exists()
+            or "connected" not in (run / "logs" / "node_5.log").read_text()
+        ):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.2)
+        time.sleep(3.0)  # the rollout is under way
+        assert len(processes_of_run(run.name)) == 8
+        proc.send_signal(2)  # SIGINT, as Ctrl-C
+        proc.wait(timeout=30)
+        time.sleep(0.5)
+        assert processes_of_run(run.name) == []
+    finally:
+        kill_all(processes_of_run(run.name))
+        proc.kill()
+
+
+def test_node_that_never_appears_fails_the_run_naming_it(tmp_path):
+    run, endpoint = tmp_path / "missing", free_endpoint()
+    coord = subprocess.Popen(
+        CLI
+        + [
+            "coordinator",
+            "--run-dir",
+            str(run),
+            "--endpoint",
+            endpoint,
+            "--no-progress",
+            "--set",
+            'task="manyagent_ant_2x3"',
+            "--set",
+            "num_envs=2",
+            "--set",
+            "rollout_length=10",
+            "--set",
+            "steps=20",
+            "--set",
+            "startup_timeout_s=15",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    helpers = []
+    try:
+        time.sleep(2.0)
+        common = ["--connect", endpoint, "--run", run.name]
+        helpers.append(
+            subprocess.Popen(
+                CLI + ["sim", *common],
+                cwd=ROOT,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
+        helpers.append(
+            subprocess.Popen(
+                CLI + ["node", "--agent", "0", *common],
+                cwd=ROOT,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
+        start = time.monotonic()
+        out, err = coord.communicate(timeout=60)
+        assert coord.returncode == 1
+        assert "node/1" in err and f"safehop/{run.name}/alive/node/1" in err
+        assert "never appeared within 15 s" in err
+        assert "node/0" not in err.split("never appeared")[0].split("coordinator:")[-1]
+        assert time.monotonic() - start < 30
+        assert (run / "config.toml").is_file()
+    finally:
+        for h in helpers:
+            h.kill()
+            h.wait()
+        coord.kill()
