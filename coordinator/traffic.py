@@ -96,7 +96,8 @@ def format_report(rep: dict) -> str:
         lines.append(
             f"{a['agent']:>5} {len(a['neighbourhood']):>4} {a['state_msgs_in_per_step']:>13.3f} "
             f"{len(a['neighbourhood']):>6} {a['state_bytes_in_per_step']:>10.0f} "
-            f"{a['action_msgs_out'] / rep['control_steps']:>12.3f} {a['action_bytes_out_per_step']:>10.0f} "
+            f"{a['action_msgs_out'] / rep['control_steps']:>12.3f} "
+            f"{a['action_bytes_out_per_step']:>10.0f} "
             f"{a['token_msgs_in_per_iteration']:>9.2f} {a['token_msgs_out_per_iteration']:>10.2f} "
             f"{'yes' if a['matches_model'] else 'NO'}"
         )

@@ -1,5 +1,6 @@
 """Helpers for tests that run real process clusters on loopback."""
 
+import contextlib
 import os
 import signal
 import socket
@@ -36,7 +37,5 @@ def processes_of_run(run_id: str) -> list[int]:
 
 def kill_all(pids: list[int]) -> None:
     for pid in pids:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
