@@ -5,17 +5,27 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
 PR_SET_PDEATHSIG = 1
+PARENT_ENV = "SAFEHOP_PARENT_PID"
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    with contextlib.suppress(OSError):
+def die_with_parent() -> None:
+    """Called first thing in a child: ask the kernel to SIGTERM us when the coordinator dies,
+    and leave at once if it is already gone. (Set in the child itself, not with preexec_fn:
+    the coordinator holds Zenoh threads and must not run Python between fork and exec.)"""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent:
+        return
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != int(parent):
+        raise SystemExit("the coordinator that started this process is gone")
 
 
 class ChildFailed(RuntimeError):
@@ -29,12 +39,13 @@ class LocalCluster:
 
     def spawn(self, name: str, args: list[str]) -> None:
         log = (self.log_dir / f"{name}.log").open("ab")
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}
         self.children[name] = subprocess.Popen(
             [sys.executable, "-m", "coordinator.cli", *args],
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
-            preexec_fn=_die_with_parent,
+            env=env,
         )
         log.close()
 

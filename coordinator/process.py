@@ -11,6 +11,7 @@ from pathlib import Path
 
 from bus.keys import KeySpace
 from bus.session import Bus
+from coordinator.cluster import die_with_parent
 from coordinator.config import config_from_toml
 from simulator.catalog import task_info
 from simulator.graph import make_graph
@@ -24,8 +25,9 @@ def _terminate(signum, frame):  # turn SIGTERM into a normal exit so sessions cl
 
 
 def run_process(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     signal.signal(signal.SIGTERM, _terminate)
+    die_with_parent()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     keys = KeySpace(args.run)
     name = "simulator" if args.role == "sim" else f"node {args.agent}"
     try:

@@ -31,6 +31,7 @@ class ZenohRunner(BaseRunner):
         super().__init__(cfg, run_dir)
         self.keys = KeySpace(run_id or run_id_from(run_dir.path.name))
         self.bus = Bus(self.keys, "router", cfg.endpoint, admin=True)
+        self._closed = False
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
         self.alive: set[str] = set()
         self.lost: list[str] = []
@@ -212,9 +213,14 @@ class ZenohRunner(BaseRunner):
             self.shutdown()
 
     def shutdown(self) -> None:
+        """Stop the children and close the router session (idempotent). A runner that is
+        built but never run must still be shut down: an open session with callback
+        subscribers keeps the interpreter from exiting."""
         if self.cluster is not None:
             self.cluster.stop()
-        self.bus.close()
+        if not self._closed:
+            self._closed = True
+            self.bus.close()
 
 
 class LocalClusterRunner(ZenohRunner):

@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def small(**over):
     base = {
+        "transport": "inproc",
         "task": "halfcheetah_2x3",
         "num_envs": 4,
         "rollout_length": 200,
@@ -68,6 +69,8 @@ def test_same_seed_same_numbers(tmp_path):
 
 def test_resume_continues_exactly(tmp_path):
     common = [
+        "--transport",
+        "inproc",
         "--task",
         "halfcheetah_2x3",
         "--num-envs",
@@ -222,6 +225,8 @@ def test_cli_progress_bar_and_summary(tmp_path):
             "-m",
             "coordinator.cli",
             "train",
+            "--transport",
+            "inproc",
             "--task",
             "halfcheetah_2x3",
             "--num-envs",
