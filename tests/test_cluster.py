@@ -83,10 +83,15 @@ def test_state_messages_per_step_equal_the_neighbourhood(tmp_path, kappa):
             f"{prefix}/state/{j}" for j in graph.neighbourhood(i, kappa)
         ), (i, subs)
         assert f"{prefix}/token/{i}" in subs[f"node_{i}"]
+    png = tmp_path / "bytes_vs_kappa.png"
     out = subprocess.run(
-        CLI + ["traffic", str(run), "--json"], cwd=ROOT, capture_output=True, text=True
+        CLI + ["traffic", str(run), "--json", "--plot", str(png)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
     assert out.returncode == 0 and json.loads(out.stdout)["agents"][0]["matches_model"]
+    assert png.stat().st_size > 0
 
 
 def _train_cmd(run_dir, endpoint, steps):
@@ -220,3 +225,64 @@ def test_node_that_never_appears_fails_the_run_naming_it(tmp_path):
             h.kill()
             h.wait()
         coord.kill()
+
+
+def test_cluster_assembled_by_hand_completes(tmp_path):
+    """`safehop coordinator`, `safehop sim` and `safehop node` in separate shells."""
+    run, endpoint = tmp_path / "byhand", free_endpoint()
+    coord = subprocess.Popen(
+        CLI
+        + [
+            "coordinator",
+            "--run-dir",
+            str(run),
+            "--endpoint",
+            endpoint,
+            "--no-progress",
+            "--set",
+            'task="manyagent_ant_2x3"',
+            "--set",
+            "num_envs=2",
+            "--set",
+            "rollout_length=10",
+            "--set",
+            "steps=40",
+            "--set",
+            "learner.minibatches=2",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    common = ["--connect", endpoint, "--run", run.name]
+    helpers = [
+        subprocess.Popen(
+            CLI + ["sim", *common],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+    ]
+    helpers += [
+        subprocess.Popen(
+            CLI + ["node", "--agent", str(i), *common],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    try:
+        out, err = coord.communicate(timeout=120)
+        assert coord.returncode == 0, err[-2000:]
+        for h in helpers:
+            log, _ = h.communicate(timeout=30)
+            assert h.returncode == 0 and "finished" in log, log[-2000:]
+        assert len(RunDir(run).read_metrics()) == 2
+        assert traffic_report(run)["agents"][1]["matches_model"]
+    finally:
+        for p in [coord, *helpers]:
+            p.kill()
