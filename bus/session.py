@@ -68,7 +68,11 @@ class Bus:
         payload = encode(message)
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(key)
+            # Lock-step training cannot lose a message: block on a full queue instead of
+            # Zenoh's default of dropping (a dropped 64 KB token stalled a whole run).
+            pub = self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
         pub.put(payload)
         kind, peer = self.keys.parse(key)
         self.traffic.count("out", kind, peer, len(payload))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 import tomllib
@@ -241,8 +242,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+PROCESS_COMMANDS = ("train", "coordinator", "sim", "node")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    code = _run(args)
+    if args.command in PROCESS_COMMANDS and argv is None:
+        # Zenoh's callback threads can outlive a closed session when its peer is already
+        # gone, and would hold the interpreter in threading._shutdown: all output is
+        # written and every session closed by now, so leave without waiting for them.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return args.func(args)
     except (TaskError, ConfigError) as err:
@@ -251,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     except (TimeoutError, ConnectionError, RuntimeError) as err:  # a cluster that failed
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("interrupted: every process of the run was stopped", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, CURVES_FILE = (
     "checkpoint.pt",
     "curves.png",
 )
-TIMING_COLUMNS = ("wall_time_s", "env_steps_per_s")  # the only non-deterministic columns
+TIMING_COLUMNS = ("rollout_s", "wall_time_s", "env_steps_per_s")  # the non-deterministic ones
 
 
 class RunDir:

@@ -83,6 +83,7 @@ class BaseRunner:
             while self.iteration < total:
                 start = time.perf_counter()
                 stats = self.collect()
+                rollout = time.perf_counter() - start
                 stats.update(self.train())
                 self.iteration += 1
                 wall = time.perf_counter() - start
@@ -90,6 +91,7 @@ class BaseRunner:
                     "iteration": self.iteration,
                     "env_steps": self.iteration * cfg.steps_per_iteration,
                     **stats,
+                    "rollout_s": round(rollout, 4),
                     "wall_time_s": round(wall, 4),
                     "env_steps_per_s": round(cfg.steps_per_iteration / wall, 1),
                 }
