@@ -55,7 +55,10 @@ def run_node(
     inbox = _Inbox(bus, hood)
     prev = None  # (inputs, action, logp) of the previous step
     for seq in range(total + 1):
-        msgs = inbox.states(seq, cfg.train_timeout_s if seq % T == 0 else cfg.step_timeout_s)
+        # twice the simulator's wait: when a peer stalls, the simulator (which knows who is
+        # missing) gives up first and names it
+        wait = cfg.train_timeout_s if seq % T == 0 else 2 * cfg.step_timeout_s
+        msgs = inbox.states(seq, wait)
         inputs = np.concatenate([msgs[j]["state"] for j in hood], axis=1)
         if prev is not None:
             own = msgs[agent]
@@ -81,6 +84,8 @@ def run_node(
             break
         action, logp = learner.act(inputs)
         bus.put(bus.keys.action(agent), {"seq": seq, "action": action})
+        if seq == 0:
+            print(f"node {agent}: acting (first action sent)", flush=True)
         prev = (inputs, action, logp)
     inbox.wait_stop(cfg.train_timeout_s)
 

@@ -3,9 +3,12 @@ trainer, exact message counts (our counters and the router's admin space), proce
 cycle, and a node that never appears."""
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -286,3 +289,39 @@ def test_cluster_assembled_by_hand_completes(tmp_path):
     finally:
         for p in [coord, *helpers]:
             p.kill()
+
+
+def test_a_node_that_stops_acting_fails_the_step_naming_it(tmp_path):
+    run = tmp_path / "stalled"
+    cmd = _train_cmd(run, free_endpoint(), 4000) + [
+        "--set",
+        "step_timeout_s=4",
+        "--set",
+        "rollout_length=2000",
+    ]  # one long rollout
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        log5 = run / "logs" / "node_5.log"
+        deadline = time.monotonic() + 90
+        while not log5.exists() or "acting" not in log5.read_text():
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.2)
+        time.sleep(1.0)  # mid-rollout
+        node5 = [
+            p
+            for p in processes_of_run(run.name)
+            if b"--agent\x005\x00" in Path(f"/proc/{p}/cmdline").read_bytes()
+        ]
+        assert len(node5) == 1
+        os.kill(node5[0], signal.SIGSTOP)  # alive, but never acts again
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 1
+        assert "no action for step" in err and "agent(s) [5]" in err
+        assert f"safehop/{run.name}/action/5" in err
+        time.sleep(0.5)
+        assert processes_of_run(run.name) == []
+    finally:
+        kill_all(processes_of_run(run.name))
+        proc.kill()
