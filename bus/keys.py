@@ -8,7 +8,6 @@ import re
 from dataclasses import dataclass
 
 ROOT = "safehop"
-KINDS = ("state", "action", "token", "report", "ctl")
 _RUN = re.compile(r"^[A-Za-z0-9_-]+$")
 COORDINATOR = "coordinator"
 SIMULATOR = "sim"

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import json
-import logging
 import threading
 import time
 
@@ -17,7 +16,6 @@ from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
 from coordinator.trainer import BaseRunner, episode_stats, train_stats
 
-log = logging.getLogger("safehop.coordinator")
 TRAFFIC_FILE = "traffic.csv"
 SUBSCRIPTIONS_FILE = "subscriptions.json"
 

@@ -8,7 +8,6 @@ coordinator) and reports its losses, λ and traffic counters.
 
 from __future__ import annotations
 
-import logging
 import time
 from pathlib import Path
 
@@ -19,8 +18,6 @@ from bus.keys import COORDINATOR
 from bus.session import Bus
 from node.algo import compound_factor
 from node.learner import Learner
-
-log = logging.getLogger("safehop.node")
 
 
 def run_node(

@@ -7,7 +7,6 @@ that seq from all n nodes. After every rollout it reports the finished episodes.
 
 from __future__ import annotations
 
-import logging
 import time
 
 import numpy as np
@@ -15,8 +14,6 @@ import numpy as np
 from bus.keys import SIMULATOR
 from bus.session import Bus
 from simulator.env import VecEnv
-
-log = logging.getLogger("safehop.sim")
 
 
 class MissingActionError(TimeoutError):
