@@ -168,55 +168,39 @@ def test_sigint_mid_rollout_leaves_no_process(tmp_path):
         proc.kill()
 
 
-def test_node_that_never_appears_fails_the_run_naming_it(tmp_path):
-    run, endpoint = tmp_path / "missing", free_endpoint()
+def _by_hand(run, endpoint, settings, agents):
+    """`safehop coordinator`, then `safehop sim` and `safehop node` for ``agents``, each a
+    separate process as if started in separate shells."""
+    sets = [
+        x
+        for kv in ['task="manyagent_ant_2x3"', "num_envs=2", "rollout_length=10", *settings]
+        for x in ("--set", kv)
+    ]
     coord = subprocess.Popen(
         CLI
-        + [
-            "coordinator",
-            "--run-dir",
-            str(run),
-            "--endpoint",
-            endpoint,
-            "--no-progress",
-            "--set",
-            'task="manyagent_ant_2x3"',
-            "--set",
-            "num_envs=2",
-            "--set",
-            "rollout_length=10",
-            "--set",
-            "steps=20",
-            "--set",
-            "startup_timeout_s=15",
-        ],
+        + ["coordinator", "--run-dir", str(run), "--endpoint", endpoint, "--no-progress", *sets],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    helpers = []
+    common = ["--connect", endpoint, "--run", run.name]
+    roles = [["sim", *common]] + [["node", "--agent", str(i), *common] for i in agents]
+    helpers = [
+        subprocess.Popen(
+            CLI + r, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for r in roles
+    ]
+    return coord, helpers
+
+
+def test_node_that_never_appears_fails_the_run_naming_it(tmp_path):
+    run = tmp_path / "missing"
+    coord, helpers = _by_hand(run, free_endpoint(), ["steps=20", "startup_timeout_s=15"], [0])
     try:
-        time.sleep(2.0)
-        common = ["--connect", endpoint, "--run", run.name]
-        helpers.append(
-            subprocess.Popen(
-                CLI + ["sim", *common],
-                cwd=ROOT,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-        )
-        helpers.append(
-            subprocess.Popen(
-                CLI + ["node", "--agent", "0", *common],
-                cwd=ROOT,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-        )
         start = time.monotonic()
-        out, err = coord.communicate(timeout=60)
+        _, err = coord.communicate(timeout=60)
         assert coord.returncode == 1
         assert "node/1" in err and f"safehop/{run.name}/alive/node/1" in err
         assert "never appeared within 15 s" in err
@@ -224,62 +208,16 @@ def test_node_that_never_appears_fails_the_run_naming_it(tmp_path):
         assert time.monotonic() - start < 30
         assert (run / "config.toml").is_file()
     finally:
-        for h in helpers:
-            h.kill()
-            h.wait()
-        coord.kill()
+        for p in [coord, *helpers]:
+            p.kill()
+            p.wait()
 
 
 def test_cluster_assembled_by_hand_completes(tmp_path):
-    """`safehop coordinator`, `safehop sim` and `safehop node` in separate shells."""
-    run, endpoint = tmp_path / "byhand", free_endpoint()
-    coord = subprocess.Popen(
-        CLI
-        + [
-            "coordinator",
-            "--run-dir",
-            str(run),
-            "--endpoint",
-            endpoint,
-            "--no-progress",
-            "--set",
-            'task="manyagent_ant_2x3"',
-            "--set",
-            "num_envs=2",
-            "--set",
-            "rollout_length=10",
-            "--set",
-            "steps=40",
-            "--set",
-            "learner.minibatches=2",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    common = ["--connect", endpoint, "--run", run.name]
-    helpers = [
-        subprocess.Popen(
-            CLI + ["sim", *common],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-    ]
-    helpers += [
-        subprocess.Popen(
-            CLI + ["node", "--agent", str(i), *common],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for i in range(2)
-    ]
+    run = tmp_path / "byhand"
+    coord, helpers = _by_hand(run, free_endpoint(), ["steps=40", "learner.minibatches=2"], [0, 1])
     try:
-        out, err = coord.communicate(timeout=120)
+        _, err = coord.communicate(timeout=120)
         assert coord.returncode == 0, err[-2000:]
         for h in helpers:
             log, _ = h.communicate(timeout=30)
