@@ -21,8 +21,3 @@ class Traffic:
         """[[direction, kind, peer, messages, bytes], ...], cumulative, sorted."""
         with self._lock:
             return sorted([*k, *v] for k, v in self._counts.items())
-
-    def totals(self, direction: str, kind: str) -> tuple[int, int]:
-        with self._lock:
-            rows = [v for (d, k, _), v in self._counts.items() if d == direction and k == kind]
-        return sum(r[0] for r in rows), sum(r[1] for r in rows)

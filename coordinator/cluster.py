@@ -75,6 +75,3 @@ class LocalCluster:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-
-    def pids(self) -> list[int]:
-        return [p.pid for p in self.children.values()]

@@ -104,7 +104,5 @@ def _wait_ctl(bus: Bus, name: str, timeout: float) -> None:
             raise TimeoutError(
                 f"simulator: no {name} from the coordinator within {timeout:.0f} s"
             ) from None
-        if kind == "ctl" and peer == name:
-            return
-        if kind == "ctl" and peer == "stop":
+        if kind == "ctl" and peer in (name, "stop"):  # a stop ends any wait
             return
