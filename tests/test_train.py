@@ -250,37 +250,12 @@ def test_cli_progress_bar_and_summary(tmp_path):
 
 
 def test_tight_cost_limit_lagrangian_keeps_cost_down(tmp_path):
-    """Humanoid with a speed limit: the reward pays for speed, the cost for going above
-    0.58 m/s. With a tight limit, λ grows and the episode cost ends well below the same run
-    without the Lagrangian (mappo-l against happo: both sequential, κ = diameter)."""
+    """bench/safety.py's comparison at seed 0: with a tight limit, λ grows and the episode
+    cost ends well below the same run without the Lagrangian."""
+    from bench.safety import compare
 
-    def run(preset):
-        cfg = load_config(
-            None,
-            {
-                "transport": "inproc",
-                "task": "humanoid_17x1",
-                "num_envs": 8,
-                "rollout_length": 100,
-                "episode_length": 100,
-                "steps": 12 * 800,
-                "preset": preset,
-                "learner.actor_lr": 1e-3,
-                "learner.minibatches": 4,
-                "learner.entropy_coef": 0.0,
-                "learner.lagrange_rule": "pid",
-                "learner.pid_kp": 1.0,
-                "learner.pid_ki": 1.0,
-                "learner.cost_limit": 0.0,
-            },
-        )
-        rows = start_run(cfg, tmp_path / preset).run(progress=False)
-        cost = np.array([r["episode_cost_mean"] for r in rows])
-        lam = np.array([r["lambda.0"] for r in rows])
-        return cost, lam
-
-    cost_free, lam_free = run("happo")
-    cost_safe, lam_safe = run("mappo-l")
+    r = compare(seed=0, root=tmp_path)
+    lam_free, lam_safe = np.array(r["without"]["lambda"]), np.array(r["with"]["lambda"])
     assert (lam_free == lam_free[0]).all()  # no Lagrangian: λ never moves
     assert lam_safe[-1] > 5 * lam_safe[0] and lam_safe[-1] > lam_safe[len(lam_safe) // 2]
-    assert cost_safe[-3:].mean() < 0.5 * cost_free[-3:].mean(), (cost_safe, cost_free)
+    assert r["final_cost_with"] < 0.5 * r["final_cost_without"], r
