@@ -98,14 +98,30 @@ class Bus:
             if left <= 0:
                 raise TimeoutError
             try:
-                kind, peer, key, payload = self.inbox.get(timeout=left)
+                item = self._decoded(self.inbox.get(timeout=left))
             except queue.Empty:
                 raise TimeoutError from None
+            if item is not None:
+                return item
+
+    def poll(self) -> tuple[str, str, dict] | None:
+        """Like ``recv`` but never waits: None when nothing is in the inbox."""
+        while True:
             try:
-                return kind, peer, decode(payload)
-            except CodecError as err:
-                self.rejected += 1
-                log.warning("dropped a malformed message on %s: %s", key, err)
+                item = self._decoded(self.inbox.get_nowait())
+            except queue.Empty:
+                return None
+            if item is not None:
+                return item
+
+    def _decoded(self, raw: tuple[str, str, str, bytes]) -> tuple[str, str, dict] | None:
+        kind, peer, key, payload = raw
+        try:
+            return kind, peer, decode(payload)
+        except CodecError as err:
+            self.rejected += 1
+            log.warning("dropped a malformed message on %s: %s", key, err)
+            return None
 
     # ---------------------------------------------------------------- control
 

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 PR_SET_PDEATHSIG = 1
@@ -60,10 +61,16 @@ class LocalCluster:
                     f"{self.log_dir / (name + '.log')}:\n{tail}"
                 )
 
-    def wait(self, timeout: float) -> None:
-        for proc in self.children.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(timeout=timeout)
+    def wait(self, timeout: float, any_exit: bool = False) -> None:
+        """Wait until every child has exited (or, with ``any_exit``, the first one)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            codes = [proc.poll() for proc in self.children.values()]
+            if (any_exit and any(c is not None for c in codes)) or all(
+                c is not None for c in codes
+            ):
+                return
+            time.sleep(0.05)
 
     def stop(self, grace: float = 5.0) -> None:
         for proc in self.children.values():

@@ -53,6 +53,7 @@ class RunConfig:
     seed: int = 0
     steps: int = 160_000  # total env steps (copies x control steps)
     num_envs: int = 16
+    env_groups: int = 2  # groups of copies in flight: one steps while the learners act on another
     rollout_length: int = 1000
     episode_length: int | None = None  # None: the task's 1000
     order: str = "random"
@@ -115,6 +116,10 @@ class RunConfig:
         for name in ("num_envs", "rollout_length", "steps", "torch_threads"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.env_groups <= self.num_envs:
+            raise ConfigError(
+                f"env_groups must lie in 1..num_envs ({self.num_envs}), got {self.env_groups}"
+            )
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"episode_length must be >= 1, got {self.episode_length}")
         if self.steps % self.steps_per_iteration:

@@ -1,8 +1,9 @@
 """`safehop traffic`: measured messages and bytes per agent next to the analytic model.
 
-Model, per node i over K iterations of T steps: state messages in = |N_i^κ| per step (plus
-the initial state of the run: |N_i^κ|·(K·T + 1) in all), 1 action out per step, 1 token in
-and 1 token out per iteration. Bytes are payload bytes, codec framing included.
+Model, per node i over K iterations of T steps with the copies in G env groups: state
+messages in = G·|N_i^κ| per step (plus the initial state of the run: G·|N_i^κ|·(K·T + 1) in
+all), G actions out per step, 1 token in and 1 token out per iteration. Bytes are payload
+bytes, codec framing included.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def traffic_report(run_dir: str | Path) -> dict:
         rows = list(csv.DictReader(f))
     iterations = max(int(r["iteration"]) for r in rows)
     steps = iterations * cfg.rollout_length
+    groups = cfg.env_groups
     totals: dict[tuple, list[int]] = defaultdict(lambda: [0, 0])
     for r in rows:
         if int(r["iteration"]) == iterations:  # counters are cumulative
@@ -55,11 +57,11 @@ def traffic_report(run_dir: str | Path) -> dict:
                 "agent": i,
                 "neighbourhood": list(hood),
                 "state_msgs_in": state_in[0],
-                "state_msgs_in_model": len(hood) * (steps + 1),
+                "state_msgs_in_model": groups * len(hood) * (steps + 1),
                 "state_msgs_in_per_step": state_in[0] / (steps + 1),
                 "state_bytes_in_per_step": state_in[1] / (steps + 1),
                 "action_msgs_out": action_out[0],
-                "action_msgs_out_model": steps,
+                "action_msgs_out_model": groups * steps,
                 "action_bytes_out_per_step": action_out[1] / steps,
                 "token_msgs_in_per_iteration": token_in[0] / iterations,
                 "token_msgs_out_per_iteration": token_out[0] / iterations,
@@ -81,6 +83,7 @@ def traffic_report(run_dir: str | Path) -> dict:
         "iterations": iterations,
         "control_steps": steps,
         "num_envs": cfg.num_envs,
+        "env_groups": groups,
         "agents": agents,
     }
 
@@ -88,21 +91,24 @@ def traffic_report(run_dir: str | Path) -> dict:
 def format_report(rep: dict) -> str:
     lines = [
         f"{rep['run']}: {rep['task']}, kappa {rep['kappa']}, {rep['iterations']} "
-        f"iterations x {rep['control_steps'] // rep['iterations']} steps, B = {rep['num_envs']}",
+        f"iterations x {rep['control_steps'] // rep['iterations']} steps, B = {rep['num_envs']} "
+        f"in {rep['env_groups']} env groups",
         f"{'agent':>5} {'|N|':>4} {'state in/step':>13} {'model':>6} {'B in/step':>10} "
         f"{'act out/step':>12} {'B out/step':>10} {'tok in/it':>9} {'tok out/it':>10} ok",
     ]
     for a in rep["agents"]:
         lines.append(
             f"{a['agent']:>5} {len(a['neighbourhood']):>4} {a['state_msgs_in_per_step']:>13.3f} "
-            f"{len(a['neighbourhood']):>6} {a['state_bytes_in_per_step']:>10.0f} "
+            f"{rep['env_groups'] * len(a['neighbourhood']):>6} "
+            f"{a['state_bytes_in_per_step']:>10.0f} "
             f"{a['action_msgs_out'] / rep['control_steps']:>12.3f} "
             f"{a['action_bytes_out_per_step']:>10.0f} "
             f"{a['token_msgs_in_per_iteration']:>9.2f} {a['token_msgs_out_per_iteration']:>10.2f} "
             f"{'yes' if a['matches_model'] else 'NO'}"
         )
     lines.append(
-        "state in/step counts the run's initial state too: exactly |N|·(steps + 1) messages in all"
+        "state in/step counts the run's initial state too: exactly G·|N|·(steps + 1) messages "
+        "in all (G env groups)"
     )
     return "\n".join(lines)
 

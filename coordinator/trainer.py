@@ -14,7 +14,7 @@ from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
 from node.algo import compound_factor
 from node.learner import Learner
-from simulator.env import VecEnv
+from simulator.env import group_slices, make_groups
 from simulator.graph import make_graph
 from simulator.tasks import make_task
 
@@ -140,28 +140,33 @@ def _fmt(x: float) -> str:
 
 
 class InprocRunner(BaseRunner):
-    """The vectorised simulator and every learner in one process."""
+    """The vectorised simulator and every learner in one process. It visits the env groups
+    in the order the distributed simulator does, so both give the same numbers."""
 
     def __init__(self, cfg: RunConfig, run_dir: RunDir):
         super().__init__(cfg, run_dir)
         torch.set_num_threads(cfg.torch_threads)
-        self.env = VecEnv(self.task, cfg.num_envs, cfg.cost_mode, cfg.episode_length)
-        dims = self.env.state_dims
+        self.envs = make_groups(
+            self.task, cfg.num_envs, cfg.env_groups, cfg.cost_mode, cfg.episode_length
+        )
+        self.slices = group_slices(cfg.num_envs, cfg.env_groups)
+        env = self.envs[0]
+        dims = env.state_dims
         lcfg = cfg.learner_config()
         self.learners = [
             Learner(
                 i,
                 sum(dims[j] for j in hood),
-                self.env.action_dims[i],
+                env.action_dims[i],
                 lcfg,
                 seed=cfg.seed * 10_000 + i,
                 rollout_steps=cfg.rollout_length,
                 num_envs=cfg.num_envs,
-                episode_length=self.env.episode_length,
+                episode_length=env.episode_length,
             )
             for i, hood in enumerate(self.neighbourhoods)
         ]
-        self.states = self.env.reset(cfg.seed)
+        self.states = [e.reset(cfg.seed) for e in self.envs]
 
     def _inputs(self, states: list[np.ndarray]) -> list[np.ndarray]:
         return [np.concatenate([states[j] for j in hood], axis=1) for hood in self.neighbourhoods]
@@ -169,36 +174,38 @@ class InprocRunner(BaseRunner):
     def collect(self) -> dict:
         returns, costs = [], [[] for _ in self.learners]
         for _ in range(self.cfg.rollout_length):
-            inputs = self._inputs(self.states)
-            acted = [lrn.act(x) for lrn, x in zip(self.learners, inputs)]
-            result = self.env.step([a for a, _ in acted])
-            done = result.done
-            finals = self._inputs(result.final_states) if done.any() else inputs
-            for i, lrn in enumerate(self.learners):
-                lrn.record(
-                    inputs[i],
-                    acted[i][0],
-                    acted[i][1],
-                    result.reward,
-                    result.costs[i],
-                    result.terminated,
-                    done,
-                    finals[i],
-                )
-            returns += result.episode_return[done].tolist()
-            for i in range(len(self.learners)):
-                costs[i] += result.episode_costs[i, done].tolist()
-            self.states = result.states
-        last = self._inputs(self.states)
+            for g, (env, copies) in enumerate(zip(self.envs, self.slices)):
+                inputs = self._inputs(self.states[g])
+                acted = [lrn.act(x) for lrn, x in zip(self.learners, inputs)]
+                result = env.step([a for a, _ in acted])
+                done = result.done
+                finals = self._inputs(result.final_states) if done.any() else inputs
+                for i, lrn in enumerate(self.learners):
+                    lrn.record(
+                        inputs[i],
+                        acted[i][0],
+                        acted[i][1],
+                        result.reward,
+                        result.costs[i],
+                        result.terminated,
+                        done,
+                        finals[i],
+                        copies,
+                    )
+                returns += result.episode_return[done].tolist()
+                for i in range(len(self.learners)):
+                    costs[i] += result.episode_costs[i, done].tolist()
+                self.states[g] = result.states
+        last = self._inputs(
+            [np.concatenate([s[j] for s in self.states]) for j in range(self.task.n_agents)]
+        )
         for lrn, x in zip(self.learners, last):
             lrn.prepare(x)
         return episode_stats(returns, costs)
 
     def train(self) -> dict:
         order = self.draw_order()
-        per_agent: dict[int, dict] = {}
-        for i, lrn in enumerate(self.learners):
-            per_agent[i] = lrn.update_critics()
+        per_agent: dict[int, dict] = {i: {} for i in range(len(self.learners))}
         sequential = self.cfg.preset_spec.scheme == "sequential"
         ratios: dict[int, np.ndarray] = {}
         for i in order:
@@ -206,7 +213,8 @@ class InprocRunner(BaseRunner):
             ratio, actor_stats = self.learners[i].update_actor(factor)
             ratios[i] = ratio
             per_agent[i].update(actor_stats)
-        for lrn in self.learners:
+        for i, lrn in enumerate(self.learners):
+            per_agent[i].update(lrn.update_critics())
             lrn.finish_iteration()
         return train_stats(order, per_agent)
 
@@ -220,12 +228,18 @@ class InprocRunner(BaseRunner):
 
     def runner_state(self) -> dict:
         return {
-            "env": self.env.get_state(),
+            "envs": [e.get_state() for e in self.envs],
             "learners": [lrn.state_dict() for lrn in self.learners],
         }
 
     def load_runner_state(self, state: dict) -> None:
-        self.env.load_state(state["env"])
-        self.states = self.env.states()
+        if len(state["envs"]) != len(self.envs):
+            raise ValueError(
+                f"the checkpoint has {len(state['envs'])} env groups, this config "
+                f"{len(self.envs)}; resume with the run's own config"
+            )
+        for env, s in zip(self.envs, state["envs"]):
+            env.load_state(s)
+        self.states = [e.states() for e in self.envs]
         for lrn, s in zip(self.learners, state["learners"]):
             lrn.load_state_dict(s)

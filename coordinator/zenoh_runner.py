@@ -97,6 +97,13 @@ class ZenohRunner(BaseRunner):
         if self.cluster is not None:
             self.cluster.check()
         with self._alive_lock:
+            lost = bool(self.lost)
+        if lost and self.cluster is not None:
+            # a child that failed closes its session (and so loses its token) just before
+            # it exits: give it a moment, so that its own error is what gets reported
+            self.cluster.wait(timeout=2.0, any_exit=True)
+            self.cluster.check()
+        with self._alive_lock:
             if self.lost:
                 raise ProcessLost(
                     f"coordinator: lost {', '.join(self.lost)} (its liveliness "

@@ -7,6 +7,7 @@ The κ-hop input of agent i is the concatenation s_j for j in N_i^κ in ascendin
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -80,7 +81,11 @@ def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
 
 
 class GaussianActor(nn.Module):
-    """Diagonal Gaussian policy; std = y_coef · sigmoid(param / x_coef) (HARL's form)."""
+    """Diagonal Gaussian policy; std = y_coef · sigmoid(param / x_coef) (HARL's form).
+
+    The log-density and entropy are written out rather than built through
+    ``torch.distributions``: the update runs 200 minibatches per iteration on tiny tensors,
+    where per-op overhead is the cost."""
 
     def __init__(self, inp: int, act: int, cfg: LearnerConfig):
         super().__init__()
@@ -88,9 +93,21 @@ class GaussianActor(nn.Module):
         self.std_param = nn.Parameter(torch.full((act,), cfg.std_x_coef))
         self.x_coef, self.y_coef = cfg.std_x_coef, cfg.std_y_coef
 
-    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        std = self.y_coef * torch.sigmoid(self.std_param / self.x_coef)
-        return torch.distributions.Normal(self.mean(obs), std)
+    def log_std(self) -> torch.Tensor:
+        return torch.log(self.y_coef * torch.sigmoid(self.std_param / self.x_coef))
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Summed over action dimensions: log π(a | s) per sample."""
+        log_std = self.log_std()
+        z = (actions - self.mean(obs)) * torch.exp(-log_std)
+        return (-0.5 * z.square() - log_std).sum(-1) - _HALF_LOG_2PI * actions.shape[-1]
+
+    def entropy(self) -> torch.Tensor:
+        """Entropy of the Gaussian (the same for every state)."""
+        return (self.log_std() + 0.5 + _HALF_LOG_2PI).sum()
+
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 @dataclass
@@ -108,23 +125,39 @@ class Rollout:
 
 
 class RolloutBuffer:
+    """[T, B] storage filled one group of copies at a time (each copy has its own row)."""
+
     def __init__(self, steps: int, envs: int, obs_dim: int, act_dim: int):
-        self.steps, self.envs, self.t = steps, envs, 0
+        self.steps, self.envs = steps, envs
+        self.rows = np.zeros(envs, dtype=np.int64)
         z = lambda *s: np.zeros((steps, envs, *s), dtype=np.float32)  # noqa: E731
         self.data = Rollout(z(obs_dim), z(act_dim), z(), z(), z(), z(), z(), z(obs_dim))
 
-    def add(self, obs, actions, logp, reward, cost, terminated, done, final_obs) -> None:
-        if self.t >= self.steps:
+    def add(self, copies: slice, obs, actions, logp, reward, cost, terminated, done, final_obs):
+        t = int(self.rows[copies][0])
+        if t >= self.steps:
             raise RuntimeError(f"rollout buffer full ({self.steps} steps)")
-        d, t = self.data, self.t
-        d.obs[t], d.actions[t], d.logp[t] = obs, actions, logp
-        d.rewards[t], d.costs[t], d.terminated[t], d.done[t] = reward, cost, terminated, done
-        d.final_obs[t] = np.where(np.asarray(done)[:, None] > 0, final_obs, 0.0)
-        self.t += 1
+        d, c = self.data, copies
+        d.obs[t, c], d.actions[t, c], d.logp[t, c] = obs, actions, logp
+        d.rewards[t, c], d.costs[t, c], d.terminated[t, c], d.done[t, c] = (
+            reward,
+            cost,
+            terminated,
+            done,
+        )
+        d.final_obs[t, c] = np.where(np.asarray(done)[:, None] > 0, final_obs, 0.0)
+        self.rows[c] += 1
+
+    @property
+    def t(self) -> int:
+        return int(self.rows.min())
 
     @property
     def full(self) -> bool:
-        return self.t == self.steps
+        return bool((self.rows == self.steps).all())
+
+    def clear(self) -> None:
+        self.rows[:] = 0
 
 
 class Learner:
@@ -147,11 +180,12 @@ class Learner:
         self.actor = GaussianActor(obs_dim, act_dim, cfg)
         self.critic = _mlp(obs_dim, cfg.hidden, 1)
         self.cost_critic = _mlp(obs_dim, cfg.hidden, 1)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
+        # fused Adam: one kernel per step instead of a dozen ops per parameter
+        self.actor_opt = torch.optim.Adam(
+            self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5, fused=True
+        )
         self.critic_opt = torch.optim.Adam(
-            list(self.critic.parameters()) + list(self.cost_critic.parameters()),
-            lr=cfg.critic_lr,
-            eps=1e-5,
+            self._critic_parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
         )
         self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
         self.lagrange = LagrangeMultiplier(
@@ -164,28 +198,42 @@ class Learner:
             cfg.pid_kd,
         )
         self.generator = torch.Generator().manual_seed(seed)
+        # actor and critics shuffle with their own generators, so the critic update may run
+        # before, after or interleaved with the actor update and give the same numbers
         self.np_rng = np.random.default_rng(seed)
+        self.critic_rng = np.random.default_rng([seed, 1])
         self.episode_cost_acc = np.zeros(num_envs)
         self.recent_episode_costs: list[float] = []
         self.buffer = RolloutBuffer(rollout_steps, num_envs, obs_dim, act_dim)
         self._prepared: dict | None = None
+        self._critic_job = None
+        self._critic_losses: list[tuple[float, float]] = []
+
+    def _critic_parameters(self) -> list[nn.Parameter]:
+        return list(self.critic.parameters()) + list(self.cost_critic.parameters())
 
     # ------------------------------------------------------------------ acting
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        dist = self.actor.dist(torch.as_tensor(obs, dtype=torch.float32))
-        noise = torch.randn(dist.loc.shape, generator=self.generator)
-        action = dist.loc + dist.scale * noise
-        return action.numpy(), dist.log_prob(action).sum(-1).numpy()
+        """Sample actions for a batch of κ-hop inputs (one group of copies)."""
+        x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
+        mean = self.actor.mean(x)
+        noise = torch.randn(mean.shape, generator=self.generator)
+        action = mean + torch.exp(self.actor.log_std()) * noise
+        return action.numpy(), self.actor.log_prob(x, action).numpy()
 
-    def record(self, obs, actions, logp, reward, cost, terminated, done, final_obs) -> None:
-        """Store one step; also tracks this agent's episode costs (its J_c)."""
-        self.buffer.add(obs, actions, logp, reward, cost, terminated, done, final_obs)
-        self.episode_cost_acc += cost
+    def record(
+        self, obs, actions, logp, reward, cost, terminated, done, final_obs, copies=slice(None)
+    ) -> None:
+        """Store one step of the copies ``copies``; also tracks this agent's episode costs
+        (its J_c)."""
+        self.buffer.add(copies, obs, actions, logp, reward, cost, terminated, done, final_obs)
+        acc = self.episode_cost_acc[copies]  # a view: updates the accumulator
+        acc += cost
         for b in np.flatnonzero(np.asarray(done) > 0):
-            self.recent_episode_costs.append(float(self.episode_cost_acc[b]))
-            self.episode_cost_acc[b] = 0.0
+            self.recent_episode_costs.append(float(acc[b]))
+            acc[b] = 0.0
 
     def episode_cost(self) -> float:
         """J_c: mean cost of the episodes that ended this rollout; without any, the running
@@ -203,9 +251,11 @@ class Learner:
         return norm.denormalize(out.astype(np.float64))
 
     def prepare(self, last_obs: np.ndarray) -> None:
-        """After a full rollout: values, GAE for reward and cost, normalised targets."""
+        """After a full rollout: values, GAE for reward and cost, normalised targets. The
+        critics' update of the previous iteration is completed first if still pending."""
         if not self.buffer.full:
             raise RuntimeError(f"rollout has {self.buffer.t} of {self.buffer.steps} steps")
+        self.finish_critics()
         d, cfg = self.buffer.data, self.cfg
         T, B = d.rewards.shape
         prepared = {}
@@ -231,27 +281,34 @@ class Learner:
             )
             norm.update(ret)
             prepared[key] = (adv.reshape(-1), norm.normalize(ret).reshape(-1))
-        prepared["obs"] = torch.as_tensor(d.obs.reshape(T * B, -1))
-        prepared["actions"] = torch.as_tensor(d.actions.reshape(T * B, -1))
-        prepared["logp"] = torch.as_tensor(d.logp.reshape(-1))
+        # copies: the critics may still train on them while the next rollout refills the buffer
+        prepared["obs"] = torch.tensor(d.obs.reshape(T * B, -1))
+        prepared["actions"] = torch.tensor(d.actions.reshape(T * B, -1))
+        prepared["logp"] = torch.tensor(d.logp.reshape(-1))
         self._prepared = prepared
 
-    def _minibatches(self, n: int):
+    def _minibatches(self, n: int, rng: np.random.Generator):
         per = max(1, n // self.cfg.minibatches)
         for _ in range(self.cfg.epochs):
-            perm = self.np_rng.permutation(n)
+            perm = torch.from_numpy(rng.permutation(n))
             for k in range(self.cfg.minibatches):
                 idx = perm[k * per : (k + 1) * per]
                 if len(idx):
-                    yield torch.as_tensor(idx)
+                    yield idx
 
-    def update_critics(self) -> dict:
-        p, cfg = self._prepared, self.cfg
+    def start_critics(self) -> None:
+        """Queue this iteration's critic update; run it with ``critic_step`` (one minibatch
+        at a time, e.g. while waiting for messages) or ``finish_critics``."""
+        p = self._prepared
         ret_r = torch.as_tensor(p["r"][1], dtype=torch.float32)
         ret_c = torch.as_tensor(p["c"][1], dtype=torch.float32)
-        losses = []
-        for idx in self._minibatches(len(ret_r)):
-            obs = p["obs"][idx]
+        self._critic_job = self._critic_minibatches(p["obs"], ret_r, ret_c)
+        self._critic_losses = []
+
+    def _critic_minibatches(self, obs_all: torch.Tensor, ret_r: torch.Tensor, ret_c: torch.Tensor):
+        cfg, params = self.cfg, self._critic_parameters()
+        for idx in self._minibatches(len(ret_r), self.critic_rng):
+            obs = obs_all[idx]
             loss_r = nn.functional.huber_loss(
                 self.critic(obs).squeeze(-1), ret_r[idx], delta=cfg.huber_delta
             )
@@ -261,79 +318,120 @@ class Learner:
             loss = cfg.value_coef * (loss_r + loss_c)
             self.critic_opt.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(
-                list(self.critic.parameters()) + list(self.cost_critic.parameters()),
-                cfg.max_grad_norm,
-            )
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
             self.critic_opt.step()
-            losses.append((loss_r.item(), loss_c.item()))
-        lr, lc = np.mean(losses, axis=0)
-        return {"critic_loss": float(lr), "cost_critic_loss": float(lc)}
+            self._critic_losses.append(torch.stack([loss_r.detach(), loss_c.detach()]))
+            yield
+
+    @property
+    def critics_pending(self) -> bool:
+        return self._critic_job is not None
+
+    def critic_step(self) -> bool:
+        """One critic minibatch; False when there was none left (the update is complete)."""
+        if self._critic_job is None:
+            return False
+        if next(self._critic_job, StopIteration) is StopIteration:
+            self._critic_job = None
+            return False
+        return True
+
+    def finish_critics(self) -> dict:
+        """Run what is left of the queued critic update; its mean losses."""
+        while self.critic_step():
+            pass
+        if not self._critic_losses:
+            return {}
+        lr, lc = torch.stack(self._critic_losses).mean(0).tolist()
+        self._critic_losses = []
+        return {"critic_loss": lr, "cost_critic_loss": lc}
+
+    def update_critics(self) -> dict:
+        self.start_critics()
+        return self.finish_critics()
 
     def update_actor(self, factor: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """PPO-Lagrangian epochs weighted by the sequential factor M (ones when None).
         Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's M)."""
-        p, cfg = self._prepared, self.cfg
+        p, cfg, actor = self._prepared, self.cfg, self.actor
         n = len(p["logp"])
         m = torch.ones(n) if factor is None else torch.as_tensor(factor, dtype=torch.float32)
         adv_r = normalize_advantages(torch.as_tensor(p["r"][0], dtype=torch.float32))
         adv_c = normalize_advantages(torch.as_tensor(p["c"][0], dtype=torch.float32))
         j_c = self.episode_cost()
+        params = list(actor.parameters())
         stats = []
-        for idx in self._minibatches(n):
-            dist = self.actor.dist(p["obs"][idx])
-            logp = dist.log_prob(p["actions"][idx]).sum(-1)
+        for idx in self._minibatches(n, self.np_rng):
+            logp = actor.log_prob(p["obs"][idx], p["actions"][idx])
             ratio = torch.exp(logp - p["logp"][idx])
             lam = self.lagrange.value if cfg.lagrangian else 0.0
             advantage = adv_r[idx] - lam * adv_c[idx]
             surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
-            entropy = dist.entropy().sum(-1).mean()
+            entropy = actor.entropy()
             loss = -surrogate - cfg.entropy_coef * entropy
             self.actor_opt.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
             self.actor_opt.step()
             if cfg.lagrangian:
                 ratio_cost = float((ratio.detach() * adv_c[idx]).mean())
                 self.lagrange.minibatch_step(j_c, cfg.cost_limit, ratio_cost)
-            kl = float((p["logp"][idx] - logp.detach()).mean())
-            stats.append((loss.item(), entropy.item(), kl))
+            kl = (p["logp"][idx] - logp.detach()).mean()
+            stats.append(torch.stack([loss.detach(), entropy.detach(), kl]))
         if cfg.lagrangian:
             self.lagrange.iteration_step(j_c, cfg.cost_limit)
         with torch.no_grad():
-            logp = self.actor.dist(p["obs"]).log_prob(p["actions"]).sum(-1)
+            logp = actor.log_prob(p["obs"], p["actions"])
             new_ratio = torch.exp(logp - p["logp"]).numpy().astype(np.float64)
-        loss, ent, kl = np.mean(stats, axis=0)
+        loss, ent, kl = torch.stack(stats).mean(0).tolist()
         return new_ratio, {
-            "actor_loss": float(loss),
-            "entropy": float(ent),
-            "kl": float(kl),
+            "actor_loss": loss,
+            "entropy": ent,
+            "kl": kl,
             "lambda": self.lagrange.value,
             "episode_cost_jc": j_c,
         }
 
     def finish_iteration(self) -> None:
-        self.buffer.t = 0
+        """Ready for the next rollout (a queued critic update may still be running)."""
+        self.buffer.clear()
         self.recent_episode_costs = []
         self._prepared = None
 
     # ------------------------------------------------------------------ checkpoints
 
-    def state_dict(self) -> dict:
+    def actor_state(self) -> dict:
+        """What the actor side owns: fixed from the end of the actor update until the next."""
         return {
-            "agent": self.agent,
-            "config": asdict(self.cfg),
             "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "cost_critic": self.cost_critic.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "value_norm": self.value_norm.state_dict(),
-            "cost_norm": self.cost_norm.state_dict(),
             "lagrange": self.lagrange.state_dict(),
             "generator": self.generator.get_state(),
             "np_rng": self.np_rng.bit_generator.state,
             "episode_cost_acc": self.episode_cost_acc.copy(),
+        }
+
+    def critic_state(self) -> dict:
+        """What the critic side owns (complete once the queued critic update has run)."""
+        return {
+            "critic": self.critic.state_dict(),
+            "cost_critic": self.cost_critic.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "value_norm": self.value_norm.state_dict(),
+            "cost_norm": self.cost_norm.state_dict(),
+            "critic_rng": self.critic_rng.bit_generator.state,
+        }
+
+    def state_dict(self, actor_state: dict | None = None) -> dict:
+        """The full checkpoint; ``actor_state`` (an earlier ``actor_state()``) stands in for
+        the current one when the critics finished after the actor side moved on."""
+        if self.critics_pending:
+            raise RuntimeError("finish the queued critic update before checkpointing")
+        return {
+            "agent": self.agent,
+            "config": asdict(self.cfg),
+            **(actor_state or self.actor_state()),
+            **self.critic_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -349,6 +447,7 @@ class Learner:
         self.lagrange.load_state_dict(state["lagrange"])
         self.generator.set_state(state["generator"])
         self.np_rng.bit_generator.state = state["np_rng"]
+        self.critic_rng.bit_generator.state = state["critic_rng"]
         self.episode_cost_acc = state["episode_cost_acc"].copy()
 
     def parameters_vector(self) -> np.ndarray:

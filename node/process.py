@@ -1,13 +1,19 @@
 """The learner process of agent i: receives exactly the states of N_i^κ, acts, and takes its
 turn in the sequential update when the token reaches it.
 
-Token ``token/i`` = (iteration, order, position, factor M over the T·B samples). After its
-update the node sends M·r_i to the next agent in the order (the last one to the
-coordinator) and reports its losses, λ and traffic counters.
+States come per (step, env group); the node acts on a group as soon as all of its κ-hop
+states for that group are in, so its inference overlaps the simulator's physics of the
+other group. At the end of a rollout it records the last group, waits for the token
+``token/i`` = (iteration, order, position, factor M over the T·B samples), updates its
+actor, sends M·r_i to the next agent in the order (the last one to the coordinator), and
+acts for the next rollout. Its critic update then runs one minibatch at a time whenever
+no message is waiting, overlapping the other agents' updates and the next rollout; when
+it is done the node reports its losses, λ and traffic counters and saves its checkpoint.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from pathlib import Path
 
@@ -18,6 +24,7 @@ from bus.keys import COORDINATOR
 from bus.session import Bus
 from node.algo import compound_factor
 from node.learner import Learner
+from simulator.env import group_slices
 
 
 def run_node(
@@ -32,15 +39,13 @@ def run_node(
     save_dir: Path | None = None,
 ) -> None:
     torch.set_num_threads(cfg.torch_threads)
-    T = cfg.rollout_length
-    total = cfg.iterations * T
     learner = Learner(
         agent,
         sum(state_dims[j] for j in hood),
         action_dim,
         cfg.learner_config(),
         seed=cfg.seed * 10_000 + agent,
-        rollout_steps=T,
+        rollout_steps=cfg.rollout_length,
         num_envs=cfg.num_envs,
         episode_length=episode_length,
     )
@@ -49,99 +54,146 @@ def run_node(
     bus.subscribe(bus.keys.token(agent))
     bus.subscribe(bus.keys.ctl("stop"))
     bus.declare_alive("node", agent)
-    inbox = _Inbox(bus, hood)
-    prev = None  # (inputs, action, logp) of the previous step
-    for seq in range(total + 1):
-        # twice the simulator's wait: when a peer stalls, the simulator (which knows who is
-        # missing) gives up first and names it
-        wait = cfg.train_timeout_s if seq % T == 0 else 2 * cfg.step_timeout_s
-        msgs = inbox.states(seq, wait)
-        inputs = np.concatenate([msgs[j]["state"] for j in hood], axis=1)
-        if prev is not None:
-            own = msgs[agent]
-            done = own["done"]
-            finals = (
-                np.concatenate([msgs[j]["final"] for j in hood], axis=1) if done.any() else inputs
-            )
-            learner.record(
-                prev[0],
-                prev[1],
-                prev[2],
-                own["reward"],
-                own["cost"],
-                own["terminated"],
-                done,
-                finals,
-            )
-        if seq > 0 and seq % T == 0:
-            _train(bus, learner, agent, seq // T, inputs, inbox, sequential, cfg)
-            if save_dir is not None:
-                torch.save(learner.state_dict(), save_dir / f"agent_{agent}.pt")
-        if seq == total:
-            break
-        action, logp = learner.act(inputs)
-        bus.put(bus.keys.action(agent), {"seq": seq, "action": action})
-        if seq == 0:
-            print(f"node {agent}: acting (first action sent)", flush=True)
-        prev = (inputs, action, logp)
-    inbox.wait_stop(cfg.train_timeout_s)
+    _Node(bus, learner, cfg, hood, sequential, save_dir).run()
 
 
-def _train(
-    bus: Bus,
-    learner: Learner,
-    agent: int,
-    iteration: int,
-    last_inputs: np.ndarray,
-    inbox: _Inbox,
-    sequential: bool,
-    cfg,
-) -> None:
-    learner.prepare(last_inputs)
-    stats = learner.update_critics()
-    token = inbox.token(iteration, cfg.train_timeout_s)
-    factor = token.get("factor") if sequential else None
-    ratio, actor_stats = learner.update_actor(factor)
-    stats.update(actor_stats)
-    order, pos = token["order"], token["position"]
-    passed = compound_factor([f for f in (token.get("factor"), ratio) if f is not None])
-    nxt = bus.keys.token(order[pos + 1]) if pos + 1 < len(order) else bus.keys.token(COORDINATOR)
-    bus.put(nxt, {"iteration": iteration, "order": order, "position": pos + 1, "factor": passed})
-    learner.finish_iteration()
-    bus.put(
-        bus.keys.report(agent),
-        {"iteration": iteration, "stats": stats, "zid": bus.zid, "traffic": bus.traffic.snapshot()},
-    )
+class _Node:
+    def __init__(self, bus: Bus, learner: Learner, cfg, hood, sequential: bool, save_dir):
+        self.bus, self.learner, self.cfg = bus, learner, cfg
+        self.agent, self.hood = learner.agent, hood
+        self.sequential, self.save_dir = sequential, save_dir
+        self.slices = group_slices(cfg.num_envs, cfg.env_groups)
+        self.inbox = _Inbox(bus, hood, idle=self._background)
+        self.unreported: dict | None = None  # the iteration whose critics still train
+
+    def run(self) -> None:
+        cfg, T = self.cfg, self.cfg.rollout_length
+        total = cfg.iterations * T
+        prev: list[tuple | None] = [None] * len(self.slices)  # (inputs, action, logp) per group
+        inputs: list[np.ndarray] = [np.empty(0)] * len(self.slices)
+        for seq in range(total + 1):
+            boundary = seq > 0 and seq % T == 0
+            # twice the simulator's wait: when a peer stalls, the simulator (which knows who
+            # is missing) gives up first and names it
+            wait = cfg.train_timeout_s if seq % T == 0 else 2 * cfg.step_timeout_s
+            for g, copies in enumerate(self.slices):
+                msgs = self.inbox.states(seq, g, wait)
+                inputs[g] = np.concatenate([msgs[j]["state"] for j in self.hood], axis=1)
+                if prev[g] is not None:
+                    self._record(prev[g], msgs, inputs[g], copies)
+                if not boundary and seq < total:
+                    prev[g] = self._act(seq, g, inputs[g])
+            if boundary:
+                self._train(seq // T, np.concatenate(inputs))
+                if seq < total:
+                    prev = [self._act(seq, g, x) for g, x in enumerate(inputs)]
+        self._finish_report()
+        self.inbox.wait_stop(cfg.train_timeout_s)
+
+    def _act(self, seq: int, group: int, inputs: np.ndarray) -> tuple:
+        action, logp = self.learner.act(inputs)
+        self.bus.put(
+            self.bus.keys.action(self.agent), {"seq": seq, "group": group, "action": action}
+        )
+        if seq == 0 and group == 0:
+            print(f"node {self.agent}: acting (first action sent)", flush=True)
+        return inputs, action, logp
+
+    def _record(self, prev: tuple, msgs: dict, inputs: np.ndarray, copies: slice) -> None:
+        own = msgs[self.agent]
+        done = own["done"]
+        finals = (
+            np.concatenate([msgs[j]["final"] for j in self.hood], axis=1) if done.any() else inputs
+        )
+        self.learner.record(
+            *prev, own["reward"], own["cost"], own["terminated"], done, finals, copies
+        )
+
+    def _train(self, iteration: int, last_inputs: np.ndarray) -> None:
+        self._finish_report()  # the previous iteration's critics, if a short rollout outran them
+        learner = self.learner
+        learner.prepare(last_inputs)
+        token = self.inbox.token(iteration, self.cfg.train_timeout_s)
+        factor = token.get("factor") if self.sequential else None
+        ratio, stats = learner.update_actor(factor)
+        order, pos = token["order"], token["position"]
+        passed = compound_factor([f for f in (token.get("factor"), ratio) if f is not None])
+        nxt = self.bus.keys.token(order[pos + 1] if pos + 1 < len(order) else COORDINATOR)
+        self.bus.put(
+            nxt, {"iteration": iteration, "order": order, "position": pos + 1, "factor": passed}
+        )
+        learner.start_critics()  # runs in the gaps from now on (see _background)
+        learner.finish_iteration()
+        self.unreported = {
+            "iteration": iteration,
+            "stats": stats,
+            "actor_state": copy.deepcopy(learner.actor_state()),
+        }
+
+    def _background(self) -> bool:
+        """Idle work between messages: one critic minibatch. True when it did some."""
+        if self.unreported is None:
+            return False
+        if self.learner.critic_step():
+            return True
+        self._finish_report()
+        return True
+
+    def _finish_report(self) -> None:
+        """Complete the pending critic update, then report and checkpoint its iteration."""
+        if self.unreported is None:
+            return
+        pending, self.unreported = self.unreported, None
+        stats = {**self.learner.finish_critics(), **pending["stats"]}
+        if self.save_dir is not None:
+            state = self.learner.state_dict(actor_state=pending["actor_state"])
+            torch.save(state, self.save_dir / f"agent_{self.agent}.pt")
+        self.bus.put(
+            self.bus.keys.report(self.agent),
+            {
+                "iteration": pending["iteration"],
+                "stats": stats,
+                "zid": self.bus.zid,
+                "traffic": self.bus.traffic.snapshot(),
+            },
+        )
 
 
 class _Inbox:
-    """Sorts arriving messages: states by seq, tokens by iteration."""
+    """Sorts arriving messages: states by (seq, group), tokens by iteration. While nothing
+    is waiting it runs ``idle`` (a unit of background work) instead of blocking."""
 
-    def __init__(self, bus: Bus, hood: tuple[int, ...]):
+    def __init__(self, bus: Bus, hood: tuple[int, ...], idle=None):
         self.bus, self.hood = bus, set(hood)
-        self.pending: dict[int, dict[int, dict]] = {}
+        self.idle = idle or (lambda: False)
+        self.pending: dict[tuple[int, int], dict[int, dict]] = {}
         self.tokens: dict[int, dict] = {}
-        self.stopped = False
 
     def _pump(self, deadline: float, what: str) -> None:
-        try:
-            kind, peer, msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
-        except TimeoutError:
-            raise TimeoutError(f"node: waited too long for {what}") from None
+        item = self.bus.poll()
+        while item is None and self.idle():
+            item = self.bus.poll()
+        if item is None:
+            try:
+                item = self.bus.recv(max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise TimeoutError(f"node: waited too long for {what}") from None
+        kind, peer, msg = item
         if kind == "state" and int(peer) in self.hood:
-            self.pending.setdefault(int(msg["seq"]), {})[int(peer)] = msg
+            key = (msg.get("seq"), msg.get("group"))
+            self.pending.setdefault(key, {})[int(peer)] = msg
         elif kind == "token":
             self.tokens[int(msg["iteration"])] = msg
         elif kind == "ctl" and peer == "stop":
             raise SystemExit("node: stopped by the coordinator")
 
-    def states(self, seq: int, timeout: float) -> dict[int, dict]:
+    def states(self, seq: int, group: int, timeout: float) -> dict[int, dict]:
         deadline = time.monotonic() + timeout
-        while len(self.pending.get(seq, {})) < len(self.hood):
-            have = self.pending.get(seq, {})
-            missing = sorted(self.hood - set(have))
-            self._pump(deadline, f"step {seq} states of agents {missing}")
-        return self.pending.pop(seq)
+        key = (seq, group)
+        while len(self.pending.get(key, {})) < len(self.hood):
+            missing = sorted(self.hood - set(self.pending.get(key, {})))
+            self._pump(deadline, f"step {seq} (env group {group}) states of agents {missing}")
+        return self.pending.pop(key)
 
     def token(self, iteration: int, timeout: float) -> dict:
         deadline = time.monotonic() + timeout

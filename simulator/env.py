@@ -64,8 +64,12 @@ class VecEnv:
         num_envs: int = 16,
         cost_mode: str = "team",
         episode_length: int | None = None,
+        first_copy: int = 0,
     ):
+        """``first_copy`` numbers the copies (for their seeds) when several VecEnvs together
+        make up one batch: copies first_copy .. first_copy + num_envs - 1."""
         self.task = make_task(task) if isinstance(task, str) else task
+        self.first_copy = first_copy
         self.episode_length = episode_length or self.task.episode_length
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -154,8 +158,11 @@ class VecEnv:
 
     def reset(self, seed: int) -> list[np.ndarray]:
         """Reset every copy; copy b draws from a generator seeded by (seed, b)."""
-        seeds = np.random.SeedSequence(seed).spawn(self.num_envs)
-        self._rng = [np.random.default_rng(s) for s in seeds]
+        copies = range(self.first_copy, self.first_copy + self.num_envs)
+        # the same generators as SeedSequence(seed).spawn(...)[b]
+        self._rng = [
+            np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(b,))) for b in copies
+        ]
         for b in range(self.num_envs):
             self._reset_copy(b)
         pos, com = self.reader.positions(self.datas)
@@ -349,6 +356,32 @@ class VecEnv:
         return np.stack([unsafe[:, list(p.cost_units)].any(1) for p in self.task.agents]).astype(
             np.float64
         )
+
+
+def group_slices(num_envs: int, groups: int) -> list[slice]:
+    """Split B copies into ``groups`` contiguous groups (sizes differ by at most one)."""
+    if not 1 <= groups <= num_envs:
+        raise ValueError(
+            f"env groups must lie in 1..{num_envs} (the number of copies), got {groups}"
+        )
+    bounds = np.cumsum([0] + [len(a) for a in np.array_split(np.arange(num_envs), groups)])
+    return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def make_groups(
+    task: TaskSpec | str,
+    num_envs: int,
+    groups: int,
+    cost_mode: str = "team",
+    episode_length: int | None = None,
+) -> list[VecEnv]:
+    """B copies as ``groups`` VecEnvs, stepped one after another so that one group's physics
+    runs while the learners act on another (two groups in flight). Copy b has the same seed
+    and physics whatever the grouping."""
+    return [
+        VecEnv(task, s.stop - s.start, cost_mode, episode_length, first_copy=s.start)
+        for s in group_slices(num_envs, groups)
+    ]
 
 
 def _update_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:

@@ -73,8 +73,9 @@ def test_state_messages_per_step_equal_the_neighbourhood(tmp_path, kappa):
     for a in rep["agents"]:
         hood = graph.neighbourhood(a["agent"], kappa)
         assert a["neighbourhood"] == list(hood)
-        assert a["state_msgs_in"] == len(hood) * (20 + 1)  # one per step, plus the first state
-        assert a["action_msgs_out"] == 20
+        # one per step and env group (2 by default), plus the first state
+        assert a["state_msgs_in"] == 2 * len(hood) * (20 + 1)
+        assert a["action_msgs_out"] == 2 * 20
         assert a["token_msgs_in_per_iteration"] == a["token_msgs_out_per_iteration"] == 1
         assert a["matches_model"]
     # independent of our counters: what the router says each node subscribed to

@@ -148,7 +148,7 @@ def test_run_directory_contents(tmp_path):
         "np_rng",
     ):
         assert key in learner, key
-    assert {"iteration", "order_rng", "runner"} <= set(ckpt) and "env" in ckpt["runner"]
+    assert {"iteration", "order_rng", "runner"} <= set(ckpt) and "envs" in ckpt["runner"]
     # the saved config reproduces the run's config
     assert load_config(run / "config.toml") == runner.cfg
 
@@ -156,7 +156,7 @@ def test_run_directory_contents(tmp_path):
 def test_kappa_sets_input_sizes(tmp_path):
     cfg = small(task="manyagent_ant_6x1", rollout_length=10, steps=40, kappa=1)
     runner = start_run(cfg, tmp_path / "k1")
-    dims = runner.env.state_dims
+    dims = runner.envs[0].state_dims
     for i, lrn in enumerate(runner.learners):
         hood = [j for j in (i - 1, i, i + 1) if 0 <= j < 6]
         assert lrn.obs_dim == sum(dims[j] for j in hood)
