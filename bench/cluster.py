@@ -1,33 +1,40 @@
-"""End-to-end speed of the Zenoh cluster against the in-process trainer and the physics
-limit, side by side in one run (same task, B, PPO settings).
+"""Speed, traffic and memory of the Zenoh cluster against the in-process trainer and the
+physics limit, side by side in one run (same task, B, paper PPO settings).
 
-    python bench/cluster.py [--task manyagent_ant_6x1] [--envs 16] [--rollout 500]
-                            [--iterations 2] [--json out.json]
+    python -m bench.cluster [--tasks manyagent_ant_6x1 ...] [--envs 16] [--rollout 1000]
+                            [--iterations 3] [--json out.json]
 
-Rollout env-steps/s counts the rollout phase only (simulator, inference, messages);
-end-to-end adds training. The first iteration of each run is a warm-up and is left out
-when there are more.
+Per task: physics-only env-steps/s (``mj_step`` on B copies, one core); in-process and
+distributed rollout and end-to-end env-steps/s; the distributed per-step round trip
+(simulator publishes a group's states -> holds all its actions) p50/p99 and the time the
+simulator sat waiting; messages and bytes received per agent per step (the worst node and
+the mean); codec framing over the array payload; peak RSS per process. The first
+iteration of each run warms up and is left out.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import socket
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from bench.physics import bench_task, machine
+from coordinator.cluster import free_endpoint
 from coordinator.config import load_config
 from coordinator.runners import start_run
+from coordinator.traffic import traffic_report
+from coordinator.zenoh_runner import RESOURCES_FILE
 
-
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+TARGETS = {
+    "zenoh_rollout_over_physics": 0.85,
+    "zenoh_end_to_end_over_inproc": 0.8,
+    "zenoh_end_to_end_env_steps_per_s": 1000,
+    "peak_rss_mb_per_node": 350,
+    "framing_overhead": 0.10,
+}
 
 
 def run_speed(transport: str, task: str, envs: int, rollout: int, iterations: int) -> dict:
@@ -39,53 +46,121 @@ def run_speed(transport: str, task: str, envs: int, rollout: int, iterations: in
             "num_envs": envs,
             "rollout_length": rollout,
             "steps": iterations * envs * rollout,
-            "endpoint": _free_endpoint(),
+            "endpoint": free_endpoint(),
         },
     )
     with tempfile.TemporaryDirectory() as tmp:
-        rows = start_run(cfg, Path(tmp) / f"bench-{transport}").run(progress=False)
-    rows = rows[1:] if len(rows) > 1 else rows
-    per_iter = envs * rollout
-    rollout_s = float(np.mean([r["rollout_s"] for r in rows]))
-    wall_s = float(np.mean([r["wall_time_s"] for r in rows]))
+        run_dir = Path(tmp) / f"bench-{transport}"
+        rows = start_run(cfg, run_dir).run(progress=False)
+        out = _speed(rows[1:] if len(rows) > 1 else rows, envs * rollout)
+        out["transport"] = transport
+        if transport == "zenoh":
+            out.update(_cluster_measures(run_dir, rows[1:] or rows))
+    return out
+
+
+def _speed(rows: list[dict], per_iteration: int) -> dict:
+    # sums, not per-row means: a node reports once its critics are done, which may fall
+    # into the next rollout, so single rows can shift time between them
+    rollout_s = sum(r["rollout_s"] for r in rows)
+    wall_s = sum(r["wall_time_s"] for r in rows)
+    steps = per_iteration * len(rows)
     return {
-        "transport": transport,
-        "rollout_env_steps_per_s": round(per_iter / rollout_s),
-        "end_to_end_env_steps_per_s": round(per_iter / wall_s),
-        "rollout_s": round(rollout_s, 2),
-        "iteration_s": round(wall_s, 2),
+        "rollout_env_steps_per_s": round(steps / rollout_s),
+        "end_to_end_env_steps_per_s": round(steps / wall_s),
+        "iteration_s": round(wall_s / len(rows), 2),
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="manyagent_ant_6x1")
-    parser.add_argument("--envs", type=int, default=16)
-    parser.add_argument("--rollout", type=int, default=500)
-    parser.add_argument("--iterations", type=int, default=2)
-    parser.add_argument("--json")
-    args = parser.parse_args()
-    physics = bench_task(args.task, args.envs, 300)
-    inproc = run_speed("inproc", args.task, args.envs, args.rollout, args.iterations)
-    zenoh = run_speed("zenoh", args.task, args.envs, args.rollout, args.iterations)
-    limit = physics["mj_step_env_steps_per_s"]
-    out = {
-        "machine": machine(),
-        "task": args.task,
-        "envs": args.envs,
-        "rollout": args.rollout,
-        "physics_only_env_steps_per_s": limit,
+def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
+    rep = traffic_report(run_dir)
+    agents = rep["agents"]
+    rss = json.loads((run_dir / RESOURCES_FILE).read_text())["peak_rss_mb"]
+    nodes = [v for k, v in rss.items() if k.startswith("node_")]
+    framing = rep["framing"]
+    wire = sum(f["bytes"] for f in framing.values())
+    arrays = sum(f["array_bytes"] for f in framing.values())
+    return {
+        "step_rtt_p50_ms": round(float(np.mean([r["step_rtt_p50_ms"] for r in rows])), 2),
+        "step_rtt_p99_ms": round(float(np.mean([r["step_rtt_p99_ms"] for r in rows])), 2),
+        "sim_wait_s_per_iteration": round(float(np.mean([r["sim_wait_s"] for r in rows])), 2),
+        "state_msgs_in_per_agent_step_max": max(a["state_msgs_in_per_step"] for a in agents),
+        "bytes_in_per_agent_step_max": round(max(a["bytes_in_per_step"] for a in agents)),
+        "bytes_in_per_agent_step_mean": round(
+            float(np.mean([a["bytes_in_per_step"] for a in agents]))
+        ),
+        "action_bytes_out_per_agent_step": round(
+            float(np.mean([a["action_bytes_out_per_step"] for a in agents]))
+        ),
+        "counts_match_model": all(a["matches_model"] for a in agents),
+        "framing_overhead": {k: round(f["overhead"], 4) for k, f in framing.items()}
+        | {"all": round(wire / arrays - 1, 4)},
+        "peak_rss_mb": {
+            "node_max": max(nodes),
+            "sim": rss.get("sim"),
+            "coordinator": rss.get("coordinator"),
+        },
+    }
+
+
+def bench(task: str, envs: int, rollout: int, iterations: int) -> dict:
+    physics = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
+    inproc = run_speed("inproc", task, envs, rollout, iterations)
+    zenoh = run_speed("zenoh", task, envs, rollout, iterations)
+    return {
+        "task": task,
+        "physics_only_env_steps_per_s": physics,
         "inproc": inproc,
         "zenoh": zenoh,
         "ratios": {
-            "inproc_rollout_over_physics": round(inproc["rollout_env_steps_per_s"] / limit, 3),
-            "zenoh_rollout_over_physics": round(zenoh["rollout_env_steps_per_s"] / limit, 3),
+            "inproc_rollout_over_physics": round(inproc["rollout_env_steps_per_s"] / physics, 3),
+            "zenoh_rollout_over_physics": round(zenoh["rollout_env_steps_per_s"] / physics, 3),
             "zenoh_end_to_end_over_inproc": round(
                 zenoh["end_to_end_env_steps_per_s"] / inproc["end_to_end_env_steps_per_s"], 3
             ),
         },
     }
-    print(json.dumps(out, indent=2))
+
+
+def scaling(results: list[dict]) -> dict:
+    """At the same κ: the worst node's received bytes per step across agent counts."""
+    worst = {r["task"]: r["zenoh"]["bytes_in_per_agent_step_max"] for r in results}
+    lo, hi = min(worst.values()), max(worst.values())
+    return {"bytes_in_per_agent_step_max": worst, "max_over_min": round(hi / lo, 3)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--tasks",
+        nargs="+",
+        default=[
+            "manyagent_ant_6x1",
+            "manyagent_ant_2x3",
+            "manyagent_ant_12x1",
+            "manyagent_ant_24x1",
+        ],
+    )
+    parser.add_argument("--envs", type=int, default=16)
+    parser.add_argument("--rollout", type=int, default=1000)
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    results = []
+    for task in args.tasks:
+        results.append(bench(task, args.envs, args.rollout, args.iterations))
+        print(json.dumps(results[-1], indent=2), flush=True)
+    out = {
+        "machine": machine(),
+        "envs": args.envs,
+        "rollout": args.rollout,
+        "iterations": args.iterations,
+        "kappa": 1,
+        "targets": TARGETS,
+        "results": results,
+        "scaling": scaling(results),
+    }
+    print(json.dumps(out["scaling"], indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
 

@@ -12,8 +12,9 @@ from collections.abc import Callable
 
 import zenoh
 
-from bus.codec import CodecError, decode, encode
+from bus.codec import CodecError, decode, encode, raw_size
 from bus.keys import KeySpace
+from bus.schema import from_wire, to_wire
 from bus.traffic import Traffic
 
 log = logging.getLogger("safehop.bus")
@@ -65,7 +66,8 @@ class Bus:
     # ---------------------------------------------------------------- data
 
     def put(self, key: str, message: dict) -> int:
-        payload = encode(message)
+        kind, peer = self.keys.parse(key)
+        payload = encode(to_wire(kind, message))
         pub = self._publishers.get(key)
         if pub is None:
             # Lock-step training cannot lose a message: block on a full queue instead of
@@ -74,8 +76,7 @@ class Bus:
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
         pub.put(payload)
-        kind, peer = self.keys.parse(key)
-        self.traffic.count("out", kind, peer, len(payload))
+        self.traffic.count("out", kind, peer, len(payload), raw_size(message))
         return len(payload)
 
     def subscribe(self, key: str) -> None:
@@ -117,7 +118,10 @@ class Bus:
     def _decoded(self, raw: tuple[str, str, str, bytes]) -> tuple[str, str, dict] | None:
         kind, peer, key, payload = raw
         try:
-            return kind, peer, decode(payload)
+            message = from_wire(kind, decode(payload))
+            if message is None:
+                raise CodecError(f"not a {kind} message")
+            return kind, peer, message
         except CodecError as err:
             self.rejected += 1
             log.warning("dropped a malformed message on %s: %s", key, err)

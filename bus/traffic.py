@@ -1,7 +1,9 @@
-"""Message and byte counters per direction, key kind and peer (the PyPI wheel exposes none)."""
+"""What a process reports about its use of the bus and the machine: message and byte
+counters per direction, key kind and peer (the PyPI wheel exposes none), and peak memory."""
 
 from __future__ import annotations
 
+import resource
 import threading
 from collections import defaultdict
 
@@ -9,15 +11,25 @@ from collections import defaultdict
 class Traffic:
     def __init__(self):
         self._lock = threading.Lock()
-        self._counts: dict[tuple[str, str, str], list[int]] = defaultdict(lambda: [0, 0])
+        self._counts: dict[tuple[str, str, str], list[int]] = defaultdict(lambda: [0, 0, 0])
 
-    def count(self, direction: str, kind: str, peer: str, nbytes: int) -> None:
+    def count(
+        self, direction: str, kind: str, peer: str, nbytes: int, array_bytes: int = 0
+    ) -> None:
+        """One message of ``nbytes`` on the wire, ``array_bytes`` of them array data (known
+        to the sender, which measures the codec's framing; receivers pass 0)."""
         with self._lock:
             c = self._counts[(direction, kind, peer)]
             c[0] += 1
             c[1] += nbytes
+            c[2] += array_bytes
 
     def snapshot(self) -> list[list]:
-        """[[direction, kind, peer, messages, bytes], ...], cumulative, sorted."""
+        """[[direction, kind, peer, messages, bytes, array bytes], ...], cumulative, sorted."""
         with self._lock:
             return sorted([*k, *v] for k, v in self._counts.items())
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, in MiB."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)

@@ -18,7 +18,15 @@ CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, CURVES_FILE = (
     "checkpoint.pt",
     "curves.png",
 )
-TIMING_COLUMNS = ("rollout_s", "wall_time_s", "env_steps_per_s")  # the non-deterministic ones
+# the non-deterministic columns (the last three from the Zenoh simulator only)
+TIMING_COLUMNS = (
+    "rollout_s",
+    "wall_time_s",
+    "env_steps_per_s",
+    "step_rtt_p50_ms",
+    "step_rtt_p99_ms",
+    "sim_wait_s",
+)
 
 
 class RunDir:

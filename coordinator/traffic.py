@@ -36,12 +36,13 @@ def traffic_report(run_dir: str | Path) -> dict:
     iterations = max(int(r["iteration"]) for r in rows)
     steps = iterations * cfg.rollout_length
     groups = cfg.env_groups
-    totals: dict[tuple, list[int]] = defaultdict(lambda: [0, 0])
+    totals: dict[tuple, list[int]] = defaultdict(lambda: [0, 0, 0])
     for r in rows:
         if int(r["iteration"]) == iterations:  # counters are cumulative
             key = (r["process"], r["direction"], r["kind"])
             totals[key][0] += int(r["messages"])
             totals[key][1] += int(r["bytes"])
+            totals[key][2] += int(r.get("array_bytes") or 0)
     agents = []
     for i in range(task.n_agents):
         proc = f"node_{i}"
@@ -78,6 +79,7 @@ def traffic_report(run_dir: str | Path) -> dict:
         )
     return {
         "run": str(run_dir),
+        "framing": _framing(totals),
         "task": task.name,
         "kappa": kappa,
         "iterations": iterations,
@@ -86,6 +88,17 @@ def traffic_report(run_dir: str | Path) -> dict:
         "env_groups": groups,
         "agents": agents,
     }
+
+
+def _framing(totals: dict[tuple, list[int]]) -> dict:
+    """Per kind of message sent: wire bytes over the array bytes they carry, minus 1."""
+    out: dict[str, dict] = {}
+    for kind in ("state", "action", "token"):
+        sent = [v for (_, direction, k), v in totals.items() if direction == "out" and k == kind]
+        wire, arrays = sum(v[1] for v in sent), sum(v[2] for v in sent)
+        if arrays:
+            out[kind] = {"bytes": wire, "array_bytes": arrays, "overhead": wire / arrays - 1}
+    return out
 
 
 def format_report(rep: dict) -> str:
@@ -105,6 +118,11 @@ def format_report(rep: dict) -> str:
             f"{a['action_bytes_out_per_step']:>10.0f} "
             f"{a['token_msgs_in_per_iteration']:>9.2f} {a['token_msgs_out_per_iteration']:>10.2f} "
             f"{'yes' if a['matches_model'] else 'NO'}"
+        )
+    for kind, f in rep["framing"].items():
+        lines.append(
+            f"{kind} messages sent: {f['bytes']} bytes for {f['array_bytes']} bytes of arrays "
+            f"(codec framing {100 * f['overhead']:.1f}%)"
         )
     lines.append(
         "state in/step counts the run's initial state too: exactly G·|N|·(steps + 1) messages "

@@ -11,6 +11,7 @@ import time
 
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, run_id_from
 from bus.session import Bus
+from bus.traffic import peak_rss_mb
 from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
@@ -18,6 +19,7 @@ from coordinator.trainer import BaseRunner, episode_stats, train_stats
 
 TRAFFIC_FILE = "traffic.csv"
 SUBSCRIPTIONS_FILE = "subscriptions.json"
+RESOURCES_FILE = "resources.json"  # peak RSS per process, as of the last iteration
 
 
 class ProcessLost(RuntimeError):
@@ -141,7 +143,8 @@ class ZenohRunner(BaseRunner):
             timeout,
         )
         self._traffic = {SIMULATOR: report["traffic"]}
-        return episode_stats(report["returns"], report["costs"])
+        self._peak_rss = {SIMULATOR: report.get("peak_rss_mb")}
+        return {**episode_stats(report["returns"], report["costs"]), **report.get("timing", {})}
 
     def train(self) -> dict:
         k, n = self.iteration + 1, self.task.n_agents
@@ -170,8 +173,13 @@ class ZenohRunner(BaseRunner):
             per_agent[i] = report["stats"]
             self.node_zids[i] = report["zid"]
             self._traffic[f"node_{i}"] = report["traffic"]
+            self._peak_rss[f"node_{i}"] = report.get("peak_rss_mb")
         self._traffic[COORDINATOR] = self.bus.traffic.snapshot()
+        self._peak_rss[COORDINATOR] = peak_rss_mb()
         self._write_traffic(k)
+        (self.run_dir.path / RESOURCES_FILE).write_text(
+            json.dumps({"peak_rss_mb": self._peak_rss}, indent=2)
+        )
         if k == 1:
             self._write_subscriptions()
         return train_stats(order, per_agent)
@@ -183,11 +191,20 @@ class ZenohRunner(BaseRunner):
             w = csv.writer(f)
             if new:
                 w.writerow(
-                    ["iteration", "process", "direction", "kind", "peer", "messages", "bytes"]
+                    [
+                        "iteration",
+                        "process",
+                        "direction",
+                        "kind",
+                        "peer",
+                        "messages",
+                        "bytes",
+                        "array_bytes",
+                    ]
                 )
             for proc, rows in self._traffic.items():
-                for direction, kind, peer, msgs, nbytes in rows:
-                    w.writerow([iteration, proc, direction, kind, peer, msgs, nbytes])
+                for row in rows:
+                    w.writerow([iteration, proc, *row])
 
     def _write_subscriptions(self) -> None:
         """What the router itself says each node subscribed to (its admin space)."""

@@ -22,6 +22,7 @@ import torch
 
 from bus.keys import COORDINATOR
 from bus.session import Bus
+from bus.traffic import peak_rss_mb
 from node.algo import compound_factor
 from node.learner import Learner
 from simulator.env import group_slices
@@ -154,6 +155,7 @@ class _Node:
                 "iteration": pending["iteration"],
                 "stats": stats,
                 "zid": self.bus.zid,
+                "peak_rss_mb": peak_rss_mb(),
                 "traffic": self.bus.traffic.snapshot(),
             },
         )

@@ -15,6 +15,7 @@ import numpy as np
 
 from bus.keys import SIMULATOR
 from bus.session import Bus
+from bus.traffic import peak_rss_mb
 from simulator.env import make_groups
 
 
@@ -38,12 +39,18 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
         _publish_states(bus, 0, g, env.reset(cfg.seed), None)
     returns: list[float] = []
     costs: list[list[float]] = [[] for _ in range(n)]
+    clock = _StepClock()
     for seq in range(total):
         # the groups in turn: while group g steps, the nodes act on group g + 1
-        timeout = cfg.train_timeout_s if seq % T == 0 else cfg.step_timeout_s
+        boundary = seq % T == 0  # these waits span a training phase
+        timeout = cfg.train_timeout_s if boundary else cfg.step_timeout_s
         for g, env in enumerate(groups):
-            result = env.step(actions.gather(seq, g, timeout))
+            asked = time.perf_counter()
+            got = actions.gather(seq, g, timeout)
+            clock.acted(seq, g, waited=time.perf_counter() - asked, counted=not boundary)
+            result = env.step(got)
             _publish_states(bus, seq + 1, g, result.states, result)
+            clock.published(seq + 1, g)
             done = result.done
             returns += result.episode_return[done].tolist()
             for i in range(n):
@@ -55,6 +62,8 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
                     "iteration": (seq + 1) // T,
                     "returns": returns,
                     "costs": costs,
+                    "timing": clock.summary(),
+                    "peak_rss_mb": peak_rss_mb(),
                     "traffic": bus.traffic.snapshot(),
                 },
             )
@@ -62,13 +71,43 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
     _wait_ctl(bus, "stop", cfg.train_timeout_s)
 
 
+class _StepClock:
+    """Per-step round trip: from publishing a group's states to holding all its actions."""
+
+    def __init__(self):
+        self.sent: dict[tuple[int, int], float] = {}
+        self.rtt: list[float] = []
+        self.waited = 0.0
+
+    def published(self, seq: int, group: int) -> None:
+        self.sent[(seq, group)] = time.perf_counter()
+
+    def acted(self, seq: int, group: int, waited: float, counted: bool) -> None:
+        """``counted``: a rollout step, not the first step after a training phase."""
+        sent = self.sent.pop((seq, group), None)
+        if counted and sent is not None:
+            self.rtt.append(time.perf_counter() - sent)
+            self.waited += waited
+
+    def summary(self) -> dict:
+        """This rollout's round trips and the time the simulator sat waiting for actions."""
+        rtt = np.array(self.rtt or [np.nan]) * 1e3
+        out = {
+            "step_rtt_p50_ms": round(float(np.percentile(rtt, 50)), 3),
+            "step_rtt_p99_ms": round(float(np.percentile(rtt, 99)), 3),
+            "sim_wait_s": round(self.waited, 3),
+        }
+        self.rtt, self.waited = [], 0.0
+        return out
+
+
 def _publish_states(bus: Bus, seq: int, group: int, states: list[np.ndarray], result) -> None:
     for i, s in enumerate(states):
         msg = {"seq": seq, "group": group, "state": s}
         if result is not None:
-            msg.update(
-                reward=result.reward,
-                cost=result.costs[i],
+            msg.update(  # float32 is what the learners store
+                reward=result.reward.astype(np.float32),
+                cost=result.costs[i].astype(np.float32),
                 terminated=result.terminated,
                 done=result.done,
             )

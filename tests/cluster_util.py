@@ -3,16 +3,11 @@
 import contextlib
 import os
 import signal
-import socket
 from pathlib import Path
 
+from coordinator.cluster import free_endpoint  # noqa: F401 (re-exported for the tests)
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def processes_of_run(run_id: str) -> list[int]:
