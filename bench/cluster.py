@@ -15,8 +15,12 @@ iteration of each run warms up and is left out.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -37,13 +41,16 @@ TARGETS = {
 }
 
 
-def run_speed(transport: str, task: str, envs: int, rollout: int, iterations: int) -> dict:
+def run_speed(
+    transport: str, task: str, envs: int, rollout: int, iterations: int, groups: int = 1
+) -> dict:
     cfg = load_config(
         None,
         {
             "transport": transport,
             "task": task,
             "num_envs": envs,
+            "env_groups": groups,
             "rollout_length": rollout,
             "steps": iterations * envs * rollout,
             "endpoint": free_endpoint(),
@@ -53,7 +60,7 @@ def run_speed(transport: str, task: str, envs: int, rollout: int, iterations: in
         run_dir = Path(tmp) / f"bench-{transport}"
         rows = start_run(cfg, run_dir).run(progress=False)
         out = _speed(rows[1:] if len(rows) > 1 else rows, envs * rollout)
-        out["transport"] = transport
+        out["transport"], out["env_groups"] = transport, groups
         if transport == "zenoh":
             out.update(_cluster_measures(run_dir, rows[1:] or rows))
     return out
@@ -80,7 +87,19 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     framing = rep["framing"]
     wire = sum(f["bytes"] for f in framing.values())
     arrays = sum(f["array_bytes"] for f in framing.values())
+    cpu = json.loads((run_dir / RESOURCES_FILE).read_text())["cpu_s"]
+    n_iter = json.loads((run_dir / RESOURCES_FILE).read_text())["iteration"]
     return {
+        # the simulator's time in mj_step over the rollout's wall time: how close the
+        # rollout came to the physics limit at the CPU speed of that very moment
+        "sim_physics_share": round(
+            sum(r["sim_physics_s"] for r in rows) / sum(r["rollout_s"] for r in rows), 3
+        ),
+        "cpu_s_per_iteration": {
+            "sim": round(cpu["sim"] / n_iter, 1),
+            "nodes": round(sum(v for k, v in cpu.items() if k.startswith("node_")) / n_iter, 1),
+            "coordinator": round(cpu["coordinator"] / n_iter, 1),
+        },
         "step_rtt_p50_ms": round(float(np.mean([r["step_rtt_p50_ms"] for r in rows])), 2),
         "step_rtt_p99_ms": round(float(np.mean([r["step_rtt_p99_ms"] for r in rows])), 2),
         "sim_wait_s_per_iteration": round(float(np.mean([r["sim_wait_s"] for r in rows])), 2),
@@ -103,28 +122,46 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     }
 
 
-def bench(task: str, envs: int, rollout: int, iterations: int) -> dict:
+def bench(task: str, envs: int, rollout: int, iterations: int, groups: list[int]) -> dict:
     physics = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
+    with busy_sibling():
+        contended = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
     inproc = run_speed("inproc", task, envs, rollout, iterations)
-    zenoh = run_speed("zenoh", task, envs, rollout, iterations)
-    return {
+    out = {
         "task": task,
         "physics_only_env_steps_per_s": physics,
+        "physics_only_with_busy_second_core": contended,
         "inproc": inproc,
-        "zenoh": zenoh,
-        "ratios": {
+    }
+    for g in groups:
+        zenoh = run_speed("zenoh", task, envs, rollout, iterations, g)
+        out[f"zenoh_g{g}"] = zenoh
+        out[f"ratios_g{g}"] = {
             "inproc_rollout_over_physics": round(inproc["rollout_env_steps_per_s"] / physics, 3),
             "zenoh_rollout_over_physics": round(zenoh["rollout_env_steps_per_s"] / physics, 3),
             "zenoh_end_to_end_over_inproc": round(
                 zenoh["end_to_end_env_steps_per_s"] / inproc["end_to_end_env_steps_per_s"], 3
             ),
-        },
-    }
+        }
+    return out
+
+
+@contextlib.contextmanager
+def busy_sibling():
+    """A process spinning on the other core: what the simulator's physics runs next to in
+    a cluster (on this machine the two cores are hyper-threads of one)."""
+    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)
+        yield
+    finally:
+        spin.kill()
+        spin.wait()
 
 
 def scaling(results: list[dict]) -> dict:
     """At the same κ: the worst node's received bytes per step across agent counts."""
-    worst = {r["task"]: r["zenoh"]["bytes_in_per_agent_step_max"] for r in results}
+    worst = {r["task"]: r["zenoh_g1"]["bytes_in_per_agent_step_max"] for r in results}
     lo, hi = min(worst.values()), max(worst.values())
     return {"bytes_in_per_agent_step_max": worst, "max_over_min": round(hi / lo, 3)}
 
@@ -144,11 +181,15 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=16)
     parser.add_argument("--rollout", type=int, default=1000)
     parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument(
+        "--groups", type=int, nargs="+", default=[1, 2], help="env groups of the first task"
+    )
     parser.add_argument("--json")
     args = parser.parse_args()
     results = []
-    for task in args.tasks:
-        results.append(bench(task, args.envs, args.rollout, args.iterations))
+    for k, task in enumerate(args.tasks):
+        groups = args.groups if k == 0 else [1]
+        results.append(bench(task, args.envs, args.rollout, args.iterations, groups))
         print(json.dumps(results[-1], indent=2), flush=True)
     out = {
         "machine": machine(),

@@ -19,6 +19,10 @@ from bus.traffic import Traffic
 
 log = logging.getLogger("safehop.bus")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# a pull queue must never fill (a full one stalls the whole session): far more than a
+# consumer that keeps up ever holds
+PULL_CAPACITY = 1 << 16
+PULL_PAUSE_S = (2e-5, 1e-3)  # polling back-off of ``take``: first and longest pause
 
 
 def make_config(mode: str, endpoint: str, admin: bool = False) -> zenoh.Config:
@@ -57,6 +61,7 @@ class Bus:
         self.inbox: queue.Queue = queue.Queue()
         self.rejected = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._pulled: dict[str, zenoh.Subscriber] = {}
         self._declared: list = []
 
     @property
@@ -90,6 +95,35 @@ class Bus:
             self.inbox.put((kind, peer, str(sample.key_expr), payload))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_pull(self, key: str) -> None:
+        """Exact-key subscription whose samples wait in Zenoh's own queue until ``take``
+        fetches them: no Python thread per sample. For the simulator, whose physics holds
+        the GIL: a callback would wait for it while an action is already in."""
+        sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(PULL_CAPACITY))
+        self._pulled[key] = sub
+        self._declared.append(sub)
+
+    def take(self, key: str, timeout: float) -> dict:
+        """Next decoded message on a ``subscribe_pull`` key, waiting up to ``timeout``;
+        malformed ones are dropped and counted."""
+        sub, (kind, peer) = self._pulled[key], self.keys.parse(key)
+        deadline = time.monotonic() + timeout
+        pause = PULL_PAUSE_S[0]
+        while True:
+            sample = sub.try_recv()
+            if sample is None:
+                if time.monotonic() > deadline:
+                    raise TimeoutError
+                time.sleep(pause)
+                pause = min(2 * pause, PULL_PAUSE_S[1])
+                continue
+            payload = sample.payload.to_bytes()
+            self.traffic.count("in", kind, peer, len(payload))
+            item = self._decoded((kind, peer, key, payload))
+            if item is not None:
+                return item[2]
+            pause = PULL_PAUSE_S[0]
 
     def recv(self, timeout: float) -> tuple[str, str, dict]:
         """Next decoded message (kind, peer, body); malformed ones are dropped and counted."""

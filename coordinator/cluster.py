@@ -15,12 +15,14 @@ from pathlib import Path
 
 PR_SET_PDEATHSIG = 1
 PARENT_ENV = "SAFEHOP_PARENT_PID"
+NICE_ENV = "SAFEHOP_NICE"
 
 
 def die_with_parent() -> None:
     """Called first thing in a child: ask the kernel to SIGTERM us when the coordinator dies,
-    and leave at once if it is already gone. (Set in the child itself, not with preexec_fn:
-    the coordinator holds Zenoh threads and must not run Python between fork and exec.)"""
+    leave at once if it is already gone, and take the niceness the launcher asked for.
+    (Done in the child itself, not with preexec_fn: the coordinator holds Zenoh threads and
+    must not run Python between fork and exec.)"""
     parent = os.environ.get(PARENT_ENV)
     if not parent:
         return
@@ -28,6 +30,9 @@ def die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != int(parent):
         raise SystemExit("the coordinator that started this process is gone")
+    nice = int(os.environ.get(NICE_ENV, "0"))
+    if nice > 0:
+        os.nice(nice)
 
 
 def free_endpoint() -> str:
@@ -46,9 +51,11 @@ class LocalCluster:
         self.log_dir = log_dir
         self.children: dict[str, subprocess.Popen] = {}
 
-    def spawn(self, name: str, args: list[str]) -> None:
+    def spawn(self, name: str, args: list[str], nice: int = 0) -> None:
+        """Start ``safehop ARGS`` as child ``name``; ``nice`` > 0 lowers its priority (it
+        sets that niceness itself, first thing)."""
         log = (self.log_dir / f"{name}.log").open("ab")
-        env = {**os.environ, PARENT_ENV: str(os.getpid())}
+        env = {**os.environ, PARENT_ENV: str(os.getpid()), NICE_ENV: str(nice)}
         self.children[name] = subprocess.Popen(
             [sys.executable, "-m", "coordinator.cli", *args],
             stdout=log,

@@ -7,7 +7,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from node.learner import LearnerConfig
+from node.config import LearnerConfig
 from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS
 from simulator.tasks import make_task
@@ -53,7 +53,10 @@ class RunConfig:
     seed: int = 0
     steps: int = 160_000  # total env steps (copies x control steps)
     num_envs: int = 16
-    env_groups: int = 2  # groups of copies in flight: one steps while the learners act on another
+    # groups of copies in flight: one steps while the learners act on another. 2 hides the
+    # round trip where cores are to spare; on a 2-core machine the extra messages cost more
+    # CPU than the overlap saves (docs/benchmarks.md), hence 1
+    env_groups: int = 1
     rollout_length: int = 1000
     episode_length: int | None = None  # None: the task's 1000
     order: str = "random"
@@ -64,6 +67,9 @@ class RunConfig:
     step_timeout_s: float = 30.0  # the simulator's wait for the actions of one step
     train_timeout_s: float = 600.0  # waits that span a training phase
     torch_threads: int = 1
+    # local cluster: the nodes run this much nicer than the simulator, whose physics is the
+    # bottleneck, so that their inference and critic updates fill the CPU it leaves free
+    node_niceness: int = 10
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     # ---------------------------------------------------------------- derived
@@ -128,6 +134,8 @@ class RunConfig:
                 f"rollout_length = {self.steps_per_iteration}); use e.g. "
                 f"{max(1, round(self.steps / self.steps_per_iteration)) * self.steps_per_iteration}"
             )
+        if not 0 <= self.node_niceness <= 19:
+            raise ConfigError(f"node_niceness must lie in 0..19, got {self.node_niceness}")
         for name in ("startup_timeout_s", "step_timeout_s", "train_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")

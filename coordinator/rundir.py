@@ -18,7 +18,7 @@ CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, CURVES_FILE = (
     "checkpoint.pt",
     "curves.png",
 )
-# the non-deterministic columns (the last three from the Zenoh simulator only)
+# the non-deterministic columns (the last four from the Zenoh simulator only)
 TIMING_COLUMNS = (
     "rollout_s",
     "wall_time_s",
@@ -26,6 +26,7 @@ TIMING_COLUMNS = (
     "step_rtt_p50_ms",
     "step_rtt_p99_ms",
     "sim_wait_s",
+    "sim_physics_s",
 )
 
 

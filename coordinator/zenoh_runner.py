@@ -11,7 +11,7 @@ import time
 
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, run_id_from
 from bus.session import Bus
-from bus.traffic import peak_rss_mb
+from bus.traffic import cpu_seconds, peak_rss_mb
 from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
@@ -19,7 +19,7 @@ from coordinator.trainer import BaseRunner, episode_stats, train_stats
 
 TRAFFIC_FILE = "traffic.csv"
 SUBSCRIPTIONS_FILE = "subscriptions.json"
-RESOURCES_FILE = "resources.json"  # peak RSS per process, as of the last iteration
+RESOURCES_FILE = "resources.json"  # peak RSS and CPU seconds per process, cumulative
 
 
 class ProcessLost(RuntimeError):
@@ -72,7 +72,9 @@ class ZenohRunner(BaseRunner):
         nodes.mkdir(exist_ok=True)
         for i in range(self.task.n_agents):
             self.cluster.spawn(
-                f"node_{i}", ["node", "--agent", str(i), *common, "--save-dir", str(nodes)]
+                f"node_{i}",
+                ["node", "--agent", str(i), *common, "--save-dir", str(nodes)],
+                nice=self.cfg.node_niceness,
             )
 
     def wait_for_processes(self) -> None:
@@ -144,6 +146,7 @@ class ZenohRunner(BaseRunner):
         )
         self._traffic = {SIMULATOR: report["traffic"]}
         self._peak_rss = {SIMULATOR: report.get("peak_rss_mb")}
+        self._cpu = {SIMULATOR: report.get("cpu_s")}
         return {**episode_stats(report["returns"], report["costs"]), **report.get("timing", {})}
 
     def train(self) -> dict:
@@ -174,11 +177,15 @@ class ZenohRunner(BaseRunner):
             self.node_zids[i] = report["zid"]
             self._traffic[f"node_{i}"] = report["traffic"]
             self._peak_rss[f"node_{i}"] = report.get("peak_rss_mb")
+            self._cpu[f"node_{i}"] = report.get("cpu_s")
         self._traffic[COORDINATOR] = self.bus.traffic.snapshot()
         self._peak_rss[COORDINATOR] = peak_rss_mb()
+        self._cpu[COORDINATOR] = cpu_seconds()
         self._write_traffic(k)
         (self.run_dir.path / RESOURCES_FILE).write_text(
-            json.dumps({"peak_rss_mb": self._peak_rss}, indent=2)
+            json.dumps(
+                {"iteration": k, "peak_rss_mb": self._peak_rss, "cpu_s": self._cpu}, indent=2
+            )
         )
         if k == 1:
             self._write_subscriptions()

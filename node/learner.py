@@ -21,52 +21,7 @@ from node.algo import (
     gae,
     normalize_advantages,
 )
-
-LAGRANGE_RULES = ("mappo-l", "pid")
-
-
-@dataclass
-class LearnerConfig:
-    """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (ALGORITHM.md)."""
-
-    actor_lr: float = 9e-5
-    critic_lr: float = 5e-3
-    epochs: int = 5
-    minibatches: int = 40
-    clip: float = 0.2
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    entropy_coef: float = 0.01
-    max_grad_norm: float = 10.0
-    hidden: int = 64
-    std_x_coef: float = 1.0
-    std_y_coef: float = 0.5
-    huber_delta: float = 10.0
-    value_coef: float = 1.0
-    lagrangian: bool = True
-    lagrange_rule: str = "mappo-l"
-    lambda_init: float = 0.78
-    lambda_lr: float = 1e-7
-    pid_kp: float = 0.1
-    pid_ki: float = 0.01
-    pid_kd: float = 0.01
-    cost_limit: float = 25.0  # on the episode cost (sum of per-step costs over an episode)
-
-    def validate(self) -> None:
-        positive = ("actor_lr", "critic_lr", "gamma", "max_grad_norm", "std_x_coef", "std_y_coef")
-        for name in positive:
-            if getattr(self, name) < 0:
-                raise ValueError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("epochs", "minibatches", "hidden"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
-            raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
-        if self.lagrange_rule not in LAGRANGE_RULES:
-            raise ValueError(
-                f"learner.lagrange_rule {self.lagrange_rule!r} is unknown; "
-                f"choose one of {', '.join(LAGRANGE_RULES)}"
-            )
+from node.config import LearnerConfig
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -98,9 +53,7 @@ class GaussianActor(nn.Module):
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Summed over action dimensions: log π(a | s) per sample."""
-        log_std = self.log_std()
-        z = (actions - self.mean(obs)) * torch.exp(-log_std)
-        return (-0.5 * z.square() - log_std).sum(-1) - _HALF_LOG_2PI * actions.shape[-1]
+        return gaussian_log_prob(self.mean(obs), self.log_std(), actions)
 
     def entropy(self) -> torch.Tensor:
         """Entropy of the Gaussian (the same for every state)."""
@@ -108,6 +61,11 @@ class GaussianActor(nn.Module):
 
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    z = (x - mean) * torch.exp(-log_std)
+    return (-0.5 * z.square() - log_std).sum(-1) - _HALF_LOG_2PI * x.shape[-1]
 
 
 @dataclass
@@ -218,10 +176,10 @@ class Learner:
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Sample actions for a batch of κ-hop inputs (one group of copies)."""
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
-        mean = self.actor.mean(x)
+        mean, log_std = self.actor.mean(x), self.actor.log_std()
         noise = torch.randn(mean.shape, generator=self.generator)
-        action = mean + torch.exp(self.actor.log_std()) * noise
-        return action.numpy(), self.actor.log_prob(x, action).numpy()
+        action = mean + torch.exp(log_std) * noise
+        return action.numpy(), gaussian_log_prob(mean, log_std, action).numpy()
 
     def record(
         self, obs, actions, logp, reward, cost, terminated, done, final_obs, copies=slice(None)
@@ -355,7 +313,7 @@ class Learner:
         Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's M)."""
         p, cfg, actor = self._prepared, self.cfg, self.actor
         n = len(p["logp"])
-        m = torch.ones(n) if factor is None else torch.as_tensor(factor, dtype=torch.float32)
+        m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
         adv_r = normalize_advantages(torch.as_tensor(p["r"][0], dtype=torch.float32))
         adv_c = normalize_advantages(torch.as_tensor(p["c"][0], dtype=torch.float32))
         j_c = self.episode_cost()

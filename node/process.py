@@ -22,7 +22,7 @@ import torch
 
 from bus.keys import COORDINATOR
 from bus.session import Bus
-from bus.traffic import peak_rss_mb
+from bus.traffic import cpu_seconds, peak_rss_mb
 from node.algo import compound_factor
 from node.learner import Learner
 from simulator.env import group_slices
@@ -156,6 +156,7 @@ class _Node:
                 "stats": stats,
                 "zid": self.bus.zid,
                 "peak_rss_mb": peak_rss_mb(),
+                "cpu_s": cpu_seconds(),
                 "traffic": self.bus.traffic.snapshot(),
             },
         )

@@ -8,6 +8,7 @@ exactly what a κ ≥ diameter learner sees.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -85,6 +86,7 @@ class VecEnv:
         self._ep_return = np.zeros(num_envs)
         self._ep_costs = np.zeros((self.n_agents, num_envs))
         self._snap: Snapshot | None = None
+        self.physics_s = 0.0  # wall time spent stepping MuJoCo (the physics limit's share)
 
     # ------------------------------------------------------------------ set-up
 
@@ -181,6 +183,7 @@ class VecEnv:
             ctrl[:, self.bomb_actuator] = 0.02 * np.sin(self._t / 3) ** 2 - 0.004
         with_contact = self.task.reward.contact_weight > 0
         unstable = np.zeros(self.num_envs, dtype=bool)
+        start = time.perf_counter()
         for b, data in enumerate(self.datas):
             data.ctrl[:] = ctrl[b]
             mujoco.mj_step(self.model, data, nstep=self.task.frame_skip)
@@ -188,6 +191,7 @@ class VecEnv:
             if with_contact:
                 mujoco.mj_rnePostConstraint(self.model, data)
             _update_kinematics(self.model, data)
+        self.physics_s += time.perf_counter() - start
         snap = self.reader.read(self.datas, prev_pos, prev_com, self.dt, with_contact)
         snap.finite &= ~unstable
         self._t += 1

@@ -15,7 +15,7 @@ import numpy as np
 
 from bus.keys import SIMULATOR
 from bus.session import Bus
-from bus.traffic import peak_rss_mb
+from bus.traffic import cpu_seconds, peak_rss_mb
 from simulator.env import make_groups
 
 
@@ -29,7 +29,7 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
     n, T = groups[0].n_agents, cfg.rollout_length
     total = cfg.iterations * T
     for i in range(n):
-        bus.subscribe(bus.keys.action(i))
+        bus.subscribe_pull(bus.keys.action(i))
     bus.subscribe(bus.keys.ctl("stop"))
     bus.subscribe(bus.keys.ctl("start"))
     bus.declare_alive(SIMULATOR, 0)
@@ -62,12 +62,18 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
                     "iteration": (seq + 1) // T,
                     "returns": returns,
                     "costs": costs,
-                    "timing": clock.summary(),
+                    "timing": {
+                        **clock.summary(),
+                        "sim_physics_s": round(sum(e.physics_s for e in groups), 3),
+                    },
                     "peak_rss_mb": peak_rss_mb(),
+                    "cpu_s": cpu_seconds(),
                     "traffic": bus.traffic.snapshot(),
                 },
             )
             returns, costs = [], [[] for _ in range(n)]
+            for e in groups:
+                e.physics_s = 0.0
     _wait_ctl(bus, "stop", cfg.train_timeout_s)
 
 
@@ -117,32 +123,52 @@ def _publish_states(bus: Bus, seq: int, group: int, states: list[np.ndarray], re
 
 
 class _ActionInbox:
-    """Actions by (seq, group): with groups in flight, the next group's may come first."""
+    """Actions by (seq, group), pulled from each agent's key in turn; one that comes
+    before its turn waits in ``early``."""
 
     def __init__(self, bus: Bus, n: int):
         self.bus, self.n = bus, n
-        self.pending: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+        self.early: list[dict[tuple, np.ndarray]] = [{} for _ in range(n)]
 
     def gather(self, seq: int, group: int, timeout: float) -> list[np.ndarray]:
         deadline = time.monotonic() + timeout
-        while len(got := self.pending.setdefault((seq, group), {})) < self.n:
-            try:
-                kind, peer, msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
-            except TimeoutError:
-                missing = [i for i in range(self.n) if i not in got]
-                raise MissingActionError(
-                    f"simulator: no action for step {seq} (env group {group}) from agent(s) "
-                    f"{missing} (keys {', '.join(self.bus.keys.action(i) for i in missing)}) "
-                    f"within {timeout:.0f} s"
-                ) from None
-            if kind == "ctl" and peer == "stop":
-                raise SystemExit("simulator: stopped by the coordinator")
-            if kind == "action":
-                self.pending.setdefault((msg.get("seq"), msg.get("group")), {})[int(peer)] = (
-                    msg.get("action")
-                )
-        del self.pending[(seq, group)]
-        return [got[i] for i in range(self.n)]
+        want = (seq, group)
+        for agent in range(self.n):
+            while want not in self.early[agent]:
+                self._check_stop()
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self._fail(want, timeout)
+                self._pull(agent, min(0.5, left))
+        actions = [self.early[agent].pop(want) for agent in range(self.n)]
+        for early in self.early:  # stale replays must not pile up
+            for old in [k for k in early if k < want]:
+                del early[old]
+        return actions
+
+    def _pull(self, agent: int, timeout: float) -> None:
+        try:
+            msg = self.bus.take(self.bus.keys.action(agent), timeout)
+        except TimeoutError:
+            return
+        got = (msg.get("seq"), msg.get("group"))
+        if all(isinstance(x, int) for x in got):
+            self.early[agent][got] = msg.get("action")
+
+    def _fail(self, want: tuple, timeout: float) -> None:
+        for agent in range(self.n):  # whatever has come in by now
+            self._pull(agent, 0.0)
+        missing = [i for i in range(self.n) if want not in self.early[i]]
+        raise MissingActionError(
+            f"simulator: no action for step {want[0]} (env group {want[1]}) from agent(s) "
+            f"{missing} (keys {', '.join(self.bus.keys.action(i) for i in missing)}) "
+            f"within {timeout:.0f} s"
+        )
+
+    def _check_stop(self) -> None:
+        item = self.bus.poll()
+        if item is not None and item[0] == "ctl" and item[1] == "stop":
+            raise SystemExit("simulator: stopped by the coordinator")
 
 
 def _wait_ctl(bus: Bus, name: str, timeout: float) -> None:

@@ -35,6 +35,7 @@ def cfg(transport, **over):
         "learner.minibatches": 4,
         "endpoint": free_endpoint(),
         "startup_timeout_s": 90.0,
+        "env_groups": 2,  # the pipelined path: groups in flight
     }
     base.update(over)
     return load_config(None, base)
@@ -73,7 +74,7 @@ def test_state_messages_per_step_equal_the_neighbourhood(tmp_path, kappa):
     for a in rep["agents"]:
         hood = graph.neighbourhood(a["agent"], kappa)
         assert a["neighbourhood"] == list(hood)
-        # one per step and env group (2 by default), plus the first state
+        # one per step and env group (2 here), plus the first state
         assert a["state_msgs_in"] == 2 * len(hood) * (20 + 1)
         assert a["action_msgs_out"] == 2 * 20
         assert a["token_msgs_in_per_iteration"] == a["token_msgs_out_per_iteration"] == 1

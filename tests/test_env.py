@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from simulator.env import ActionError, VecEnv
+from simulator.env import ActionError, VecEnv, group_slices, make_groups
 
 
 def _rollout(name, seed, steps=300, b=3):
@@ -95,3 +95,22 @@ def test_step_before_reset_and_bad_cost_mode():
         VecEnv("ant_2x4", num_envs=1).step([np.zeros((1, 4))] * 2)
     with pytest.raises(ValueError, match="cost mode"):
         VecEnv("ant_2x4", num_envs=1, cost_mode="global")
+
+
+def test_env_groups_step_the_same_copies():
+    """B copies as two groups are the same copies, bit for bit, as one VecEnv of B."""
+    whole = VecEnv("manyagent_ant_3x2", num_envs=4)
+    groups = make_groups("manyagent_ant_3x2", 4, 2)
+    first = whole.reset(7)
+    parts = [g.reset(7) for g in groups]
+    assert all(np.array_equal(first[i], np.concatenate([p[i] for p in parts])) for i in range(3))
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        acts = [rng.uniform(-1, 1, (4, d)) for d in whole.action_dims]
+        r = whole.step(acts)
+        rs = [g.step([a[s] for a in acts]) for g, s in zip(groups, group_slices(4, 2))]
+        for i in range(3):
+            assert np.array_equal(r.states[i], np.concatenate([x.states[i] for x in rs]))
+        assert np.array_equal(r.reward, np.concatenate([x.reward for x in rs]))
+    with pytest.raises(ValueError, match="env groups"):
+        group_slices(4, 5)
