@@ -31,6 +31,7 @@ from coordinator.config import load_config
 from coordinator.runners import start_run
 from coordinator.traffic import traffic_report
 from coordinator.zenoh_runner import RESOURCES_FILE
+from simulator.catalog import task_info
 
 TARGETS = {
     "zenoh_rollout_over_physics": 0.85,
@@ -160,8 +161,15 @@ def busy_sibling():
 
 
 def scaling(results: list[dict]) -> dict:
-    """At the same κ: the worst node's received bytes per step across agent counts."""
-    worst = {r["task"]: r["zenoh_g1"]["bytes_in_per_agent_step_max"] for r in results}
+    """At the same κ and per-agent state size (the Nx1 ants): the worst node's received
+    bytes per step across agent counts."""
+    dims = {r["task"]: tuple(task_info(r["task"])["state_dims"][:1]) for r in results}
+    first = dims[results[0]["task"]]
+    worst = {
+        r["task"]: r["zenoh_g1"]["bytes_in_per_agent_step_max"]
+        for r in results
+        if dims[r["task"]] == first
+    }
     lo, hi = min(worst.values()), max(worst.values())
     return {"bytes_in_per_agent_step_max": worst, "max_over_min": round(hi / lo, 3)}
 

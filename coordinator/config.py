@@ -63,7 +63,9 @@ class RunConfig:
     factor_scope: str = "all"  # "kappa": compound only κ-hop predecessors' ratios
     transport: str = "zenoh"
     endpoint: str = "tcp/127.0.0.1:7447"  # the coordinator's embedded router
-    startup_timeout_s: float = 60.0  # every process must be alive by then
+    startup_timeout_s: float = (
+        240.0  # every process alive by then (24 nodes importing torch on 2 cores: ~100 s)
+    )
     step_timeout_s: float = 30.0  # the simulator's wait for the actions of one step
     train_timeout_s: float = 600.0  # waits that span a training phase
     torch_threads: int = 1
