@@ -152,10 +152,7 @@ class Bus:
     def _decoded(self, raw: tuple[str, str, str, bytes]) -> tuple[str, str, dict] | None:
         kind, peer, key, payload = raw
         try:
-            message = from_wire(kind, decode(payload))
-            if message is None:
-                raise CodecError(f"not a {kind} message")
-            return kind, peer, message
+            return kind, peer, from_wire(kind, decode(payload))
         except CodecError as err:
             self.rejected += 1
             log.warning("dropped a malformed message on %s: %s", key, err)
