@@ -99,6 +99,7 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
         "cpu_s_per_iteration": {
             "sim": round(cpu["sim"] / n_iter, 1),
             "nodes": round(sum(v for k, v in cpu.items() if k.startswith("node_")) / n_iter, 1),
+            # the bench's own process: includes the in-process runs made before this one
             "coordinator": round(cpu["coordinator"] / n_iter, 1),
         },
         "step_rtt_p50_ms": round(float(np.mean([r["step_rtt_p50_ms"] for r in rows])), 2),
