@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import signal
 import sys
 from pathlib import Path
@@ -28,7 +27,6 @@ def _terminate(signum, frame):  # turn SIGTERM into a normal exit so sessions cl
 def run_process(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _terminate)
     die_with_parent()
-    sys.setswitchinterval(float(os.environ.get("AB_SWITCH", "0.005")))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     keys = KeySpace(args.run)
     name = "simulator" if args.role == "sim" else f"node {args.agent}"
