@@ -8,9 +8,42 @@ Both decode to a dict with these names, so process code reads ``msg["reward"]``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from bus.codec import CodecError
+
+
+@dataclass(frozen=True)
+class Header:
+    """Carried before every message body: ``[run, sender, epoch, n, body]`` on the wire.
+    run: the run id's 32-bit tag; sender: the process's name (``node/3``); epoch: the
+    cluster's recovery epoch (raised by every rewind); n: the sender's count of messages on
+    this key in this epoch, so a replayed or duplicated message shows."""
+
+    run: int
+    sender: str
+    epoch: int
+    n: int
+
+
+def wrap(header: Header, kind: str, message: dict) -> list:
+    return [header.run, header.sender, header.epoch, header.n, to_wire(kind, message)]
+
+
+def unwrap(kind: str, value) -> tuple[Header, dict]:
+    """Header and message dict; CodecError naming the problem when either is malformed."""
+    if not isinstance(value, list) or len(value) != 5:
+        raise CodecError("a message must be an array [run, sender, epoch, n, body]")
+    run, sender, epoch, n, body = value
+    for name, x in (("run", run), ("epoch", epoch), ("n", n)):
+        if not isinstance(x, int) or isinstance(x, bool) or x < 0:
+            raise CodecError(f"header field {name} must be a non-negative integer, not {x!r}")
+    if not isinstance(sender, str) or not 0 < len(sender) <= 64:
+        raise CodecError(f"header field sender must be a short string, not {sender!r}")
+    return Header(run, sender, epoch, n), from_wire(kind, body)
+
 
 POSITIONAL: dict[str, tuple[str, ...]] = {
     # seq: control step; group: env group; state: s_i of the group's copies [b, d_i];
@@ -40,17 +73,20 @@ def from_wire(kind: str, value) -> dict:
     if fields is None:
         if not isinstance(value, dict):
             raise CodecError(f"a {kind} message must be a map, not a {type(value).__name__}")
-        return value
-    if not isinstance(value, list) or len(value) > len(fields):
-        raise CodecError(f"a {kind} message must be an array of at most {len(fields)} fields")
-    message = {f: v for f, v in zip(fields, value) if v is not None}
+        message = value
+    else:
+        if not isinstance(value, list) or len(value) > len(fields):
+            raise CodecError(f"a {kind} message must be an array of at most {len(fields)} fields")
+        message = {f: v for f, v in zip(fields, value) if v is not None}
     problem = validate(kind, message)
     if problem is not None:
         raise CodecError(f"bad {kind} message: {problem}")
     return message
 
 
-# per field of the positional kinds: (dtype, rank); "int" for a non-negative integer
+# per field: (dtype, rank) for an array, or a type name ("int": a non-negative integer;
+# "number" and "bool" are scalars; "list", "map", "str" containers whose insides the
+# receiving process checks)
 _FIELDS: dict[str, dict[str, tuple[str, int] | str]] = {
     "state": {
         "seq": "int",
@@ -63,25 +99,56 @@ _FIELDS: dict[str, dict[str, tuple[str, int] | str]] = {
         "final": ("float32", 2),
     },
     "action": {"seq": "int", "group": "int", "action": ("float32", 2)},
+    # factor M over the T·B samples; absent or nil for the first agent (M = 1)
+    "token": {"iteration": "int", "order": "list", "position": "int", "factor": ("float64", 1)},
+    "report": {
+        "iteration": "int",
+        "traffic": "list",
+        "returns": "list",
+        "costs": "list",
+        "timing": "map",
+        "stats": "map",
+        "zid": "str",
+        "peak_rss_mb": "number",
+        "cpu_s": "number",
+        "refused": "map",
+        "epoch": "int",
+        "ready": "bool",
+    },
+    "ctl": {"run": "str", "epoch": "int", "iteration": "int"},
 }
-_REQUIRED = {"state": ("seq", "group", "state"), "action": ("seq", "group", "action")}
+_REQUIRED = {
+    "state": ("seq", "group", "state"),
+    "action": ("seq", "group", "action"),
+    "token": ("iteration", "order", "position"),
+    "report": ("iteration",),
+    "ctl": (),
+}
+_SCALARS = {"list": list, "map": dict, "str": str, "bool": bool}
 
 
 def validate(kind: str, message: dict) -> str | None:
-    """Why a state or action message is malformed (None when it is well formed): required
-    fields, integer counters, array dtype and rank, one row per copy, finite numbers."""
+    """Why a message is malformed (None when it is well formed): required fields, no unknown
+    ones, integer counters, scalar and container types, array dtype and rank, one row per
+    copy (state and action), finite numbers."""
     spec = _FIELDS.get(kind)
     if spec is None:
-        return None
+        return f"no message kind {kind!r}"
     missing = [f for f in _REQUIRED[kind] if f not in message]
     if missing:
         return f"missing field(s) {missing}"
+    unknown = sorted(str(f) for f in message if f not in spec)
+    if unknown:
+        return f"unknown field(s) {unknown[:5]}"
     rows = None
     for name, value in message.items():
         want = spec[name]
-        if want == "int":
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                return f"{name} must be a non-negative integer, not {value!r}"
+        if kind in ("token",) and value is None:
+            continue
+        if isinstance(want, str):
+            problem = _scalar_problem(name, want, value)
+            if problem:
+                return problem
             continue
         dtype, rank = want
         if not isinstance(value, np.ndarray) or value.dtype != dtype or value.ndim != rank:
@@ -89,10 +156,43 @@ def validate(kind: str, message: dict) -> str | None:
                 f"{value.dtype} rank {value.ndim}" if isinstance(value, np.ndarray) else type(value)
             )
             return f"{name} must be a {dtype} array of rank {rank}, not {got}"
-        if rows is None:
-            rows = len(value)
-        elif len(value) != rows:
-            return f"{name} has {len(value)} rows, the message's other arrays {rows}"
-        if dtype == "float32" and not np.isfinite(value).all():
+        if kind in POSITIONAL:
+            if rows is None:
+                rows = len(value)
+            elif len(value) != rows:
+                return f"{name} has {len(value)} rows, the message's other arrays {rows}"
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
             return f"{name} holds non-finite numbers"
+    return None
+
+
+def _scalar_problem(name: str, want: str, value) -> str | None:
+    if want == "int":
+        ok = isinstance(value, int) and not isinstance(value, bool) and value >= 0
+        return None if ok else f"{name} must be a non-negative integer, not {value!r}"
+    if want == "number":
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        return None if ok and np.isfinite(value) else f"{name} must be a finite number"
+    ok = isinstance(value, _SCALARS[want])
+    return None if ok else f"{name} must be a {want}, not {type(value).__name__}"
+
+
+def group_problem(message: dict, sizes: list[int], last_seq: int) -> str | None:
+    """Why a state or action message does not fit a run whose env groups have ``sizes``
+    copies and whose steps end at ``last_seq``: seq, group and the rows of its arrays."""
+    seq, group = message["seq"], message["group"]
+    if seq > last_seq:
+        return f"step {seq} is past the run's last step {last_seq}"
+    if group >= len(sizes):
+        return f"env group {group} does not exist (the run has {len(sizes)})"
+    rows = len(message.get("state", message.get("action")))
+    if rows != sizes[group]:
+        return f"{rows} rows, env group {group} has {sizes[group]} copies"
+    return None
+
+
+def columns_problem(message: dict, field: str, columns: int) -> str | None:
+    value = message.get(field)
+    if value is not None and value.shape[1] != columns:
+        return f"{field} has {value.shape[1]} columns, this task's {columns}"
     return None

@@ -12,9 +12,10 @@ from collections.abc import Callable
 
 import zenoh
 
-from bus.codec import CodecError, decode, encode, raw_size
+from bus.codec import encode, raw_size
+from bus.guard import Guard
 from bus.keys import KeySpace
-from bus.schema import from_wire, to_wire
+from bus.schema import Header, wrap
 from bus.traffic import Traffic
 
 log = logging.getLogger("safehop.bus")
@@ -45,12 +46,19 @@ def make_config(mode: str, endpoint: str, admin: bool = False) -> zenoh.Config:
 
 class Bus:
     """One process's view of the bus. Received samples land in ``inbox`` as raw bytes and
-    are decoded by the consumer (``recv``), so a Zenoh callback never does real work."""
+    are decoded by the consumer (``recv``), so a Zenoh callback never does real work.
+    Every message goes out with a header (run, ``sender``, epoch, count) and comes in
+    through ``guard``, which refuses and counts what does not fit."""
 
     def __init__(
-        self, keys: KeySpace, mode: str, endpoint: str = DEFAULT_ENDPOINT, admin: bool = False
+        self,
+        keys: KeySpace,
+        mode: str,
+        endpoint: str = DEFAULT_ENDPOINT,
+        admin: bool = False,
+        sender: str = "?",
     ):
-        self.keys, self.mode, self.endpoint = keys, mode, endpoint
+        self.keys, self.mode, self.endpoint, self.sender = keys, mode, endpoint, sender
         try:
             self.session = zenoh.open(make_config(mode, endpoint, admin))
         except zenoh.ZError as err:
@@ -59,7 +67,8 @@ class Bus:
             ) from None
         self.traffic = Traffic()
         self.inbox: queue.Queue = queue.Queue()
-        self.rejected = 0
+        self.guard = Guard(keys)
+        self._sent: dict[str, int] = {}  # messages put per key
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pulled: dict[str, zenoh.Subscriber] = {}
         self._declared: list = []
@@ -72,7 +81,9 @@ class Bus:
 
     def put(self, key: str, message: dict) -> int:
         kind, peer = self.keys.parse(key)
-        payload = encode(to_wire(kind, message))
+        n = self._sent[key] = self._sent.get(key, -1) + 1
+        header = Header(self.keys.tag, self.sender, self.guard.epoch, n)
+        payload = encode(wrap(header, kind, message))
         pub = self._publishers.get(key)
         if pub is None:
             # Lock-step training cannot lose a message: block on a full queue instead of
@@ -105,8 +116,8 @@ class Bus:
         self._declared.append(sub)
 
     def take(self, key: str, timeout: float) -> dict:
-        """Next decoded message on a ``subscribe_pull`` key, waiting up to ``timeout``;
-        malformed ones are dropped and counted."""
+        """Next admitted message on a ``subscribe_pull`` key, waiting up to ``timeout``;
+        refused ones are dropped and counted."""
         sub, (kind, peer) = self._pulled[key], self.keys.parse(key)
         deadline = time.monotonic() + timeout
         pause = PULL_PAUSE_S[0]
@@ -126,7 +137,7 @@ class Bus:
             pause = PULL_PAUSE_S[0]
 
     def recv(self, timeout: float) -> tuple[str, str, dict]:
-        """Next decoded message (kind, peer, body); malformed ones are dropped and counted."""
+        """Next admitted message (kind, peer, body); refused ones are dropped and counted."""
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
@@ -151,12 +162,16 @@ class Bus:
 
     def _decoded(self, raw: tuple[str, str, str, bytes]) -> tuple[str, str, dict] | None:
         kind, peer, key, payload = raw
-        try:
-            return kind, peer, from_wire(kind, decode(payload))
-        except CodecError as err:
-            self.rejected += 1
-            log.warning("dropped a malformed message on %s: %s", key, err)
-            return None
+        message = self.guard.admit(kind, peer, key, payload)
+        return None if message is None else (kind, peer, message)
+
+    @property
+    def epoch(self) -> int:
+        return self.guard.epoch
+
+    @epoch.setter
+    def epoch(self, value: int) -> None:
+        self.guard.epoch = value
 
     # ---------------------------------------------------------------- control
 

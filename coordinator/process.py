@@ -9,7 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
-from bus.keys import KeySpace
+from bus.keys import KeySpace, sender
 from bus.session import Bus
 from coordinator.cluster import die_with_parent
 from coordinator.config import config_from_toml
@@ -31,7 +31,8 @@ def run_process(args: argparse.Namespace) -> int:
     keys = KeySpace(args.run)
     name = "simulator" if args.role == "sim" else f"node {args.agent}"
     try:
-        with Bus(keys, "client", args.connect) as bus:
+        who = sender("sim") if args.role == "sim" else sender("node", args.agent)
+        with Bus(keys, "client", args.connect, sender=who) as bus:
             cfg = config_from_toml(
                 bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
                 where=f"config of run {args.run}",

@@ -22,15 +22,40 @@ SUBSCRIPTIONS_FILE = "subscriptions.json"
 RESOURCES_FILE = "resources.json"  # peak RSS and CPU seconds per process, cumulative
 
 
+SIM_REPORT_FIELDS = ("returns", "costs", "traffic")
+NODE_REPORT_FIELDS = ("stats", "zid", "traffic")
+
+
 class ProcessLost(RuntimeError):
     pass
+
+
+def _numbers(values) -> bool:
+    return isinstance(values, list) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in values
+    )
+
+
+def _report_check(fields: tuple[str, ...]):
+    def check(msg: dict) -> str | None:
+        if msg.get("ready"):
+            return None
+        missing = [f for f in fields if f not in msg]
+        if missing:
+            return f"an iteration report needs {missing}"
+        lists = [msg["returns"], *msg["costs"]] if "returns" in fields else []
+        if not all(_numbers(x) for x in lists):
+            return "returns and costs must be lists of numbers"
+        return None
+
+    return check
 
 
 class ZenohRunner(BaseRunner):
     def __init__(self, cfg: RunConfig, run_dir: RunDir, run_id: str | None = None):
         super().__init__(cfg, run_dir)
         self.keys = KeySpace(run_id or run_id_from(run_dir.path.name))
-        self.bus = Bus(self.keys, "router", cfg.endpoint, admin=True)
+        self.bus = Bus(self.keys, "router", cfg.endpoint, admin=True, sender=COORDINATOR)
         self._closed = False
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
         self.alive: set[str] = set()
@@ -38,6 +63,9 @@ class ZenohRunner(BaseRunner):
         self._alive_lock = threading.Lock()
         self.bus.watch_alive(self._on_alive)
         n = self.task.n_agents
+        self.bus.guard.expect(self.keys.report(SIMULATOR), _report_check(SIM_REPORT_FIELDS))
+        for i in range(n):
+            self.bus.guard.expect(self.keys.report(i), _report_check(NODE_REPORT_FIELDS))
         for key in [self.keys.report(SIMULATOR), self.keys.token(COORDINATOR)] + [
             self.keys.report(i) for i in range(n)
         ]:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from bus.keys import COORDINATOR
+from bus.schema import columns_problem, group_problem
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb
 from node.algo import compound_factor
@@ -50,12 +51,43 @@ def run_node(
         num_envs=cfg.num_envs,
         episode_length=episode_length,
     )
+    sizes = [c.stop - c.start for c in group_slices(cfg.num_envs, cfg.env_groups)]
+    last_seq = cfg.iterations * cfg.rollout_length
     for j in hood:
+        bus.guard.expect(bus.keys.state(j), _state_check(sizes, last_seq, state_dims[j]))
         bus.subscribe(bus.keys.state(j))
+    bus.guard.expect(bus.keys.token(agent), _token_check(agent, len(state_dims), cfg))
     bus.subscribe(bus.keys.token(agent))
     bus.subscribe(bus.keys.ctl("stop"))
     bus.declare_alive("node", agent)
     _Node(bus, learner, cfg, hood, sequential, save_dir).run()
+
+
+def _state_check(sizes: list[int], last_seq: int, dim: int):
+    def check(msg: dict) -> str | None:
+        return (
+            group_problem(msg, sizes, last_seq)
+            or columns_problem(msg, "state", dim)
+            or columns_problem(msg, "final", dim)
+        )
+
+    return check
+
+
+def _token_check(agent: int, n: int, cfg):
+    samples = cfg.rollout_length * cfg.num_envs
+
+    def check(msg: dict) -> str | None:
+        order, pos, factor = msg["order"], msg["position"], msg.get("factor")
+        if sorted(order) != list(range(n)):
+            return f"order {order!r} is not a permutation of the {n} agents"
+        if pos >= n or order[pos] != agent:
+            return f"position {pos} of order {order} is not agent {agent}'s turn"
+        if factor is not None and len(factor) != samples:
+            return f"factor has {len(factor)} samples, a rollout {samples}"
+        return None
+
+    return check
 
 
 class _Node:
@@ -158,6 +190,7 @@ class _Node:
                 "peak_rss_mb": peak_rss_mb(),
                 "cpu_s": cpu_seconds(),
                 "traffic": self.bus.traffic.snapshot(),
+                "refused": dict(self.bus.guard.refused),
             },
         )
 

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from bus.keys import SIMULATOR
+from bus.schema import columns_problem, group_problem
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb
 from simulator.env import make_groups
@@ -28,7 +29,10 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
     groups = make_groups(cfg.task, cfg.num_envs, cfg.env_groups, cfg.cost_mode, cfg.episode_length)
     n, T = groups[0].n_agents, cfg.rollout_length
     total = cfg.iterations * T
+    sizes = [e.num_envs for e in groups]
     for i in range(n):
+        check = _action_check(sizes, total - 1, groups[0].action_dims[i])
+        bus.guard.expect(bus.keys.action(i), check)
         bus.subscribe_pull(bus.keys.action(i))
     bus.subscribe(bus.keys.ctl("stop"))
     bus.subscribe(bus.keys.ctl("start"))
@@ -69,12 +73,20 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
                     "peak_rss_mb": peak_rss_mb(),
                     "cpu_s": cpu_seconds(),
                     "traffic": bus.traffic.snapshot(),
+                    "refused": dict(bus.guard.refused),
                 },
             )
             returns, costs = [], [[] for _ in range(n)]
             for e in groups:
                 e.physics_s = 0.0
     _wait_ctl(bus, "stop", cfg.train_timeout_s)
+
+
+def _action_check(sizes: list[int], last_seq: int, dim: int):
+    def check(msg: dict) -> str | None:
+        return group_problem(msg, sizes, last_seq) or columns_problem(msg, "action", dim)
+
+    return check
 
 
 class _StepClock:

@@ -1,0 +1,97 @@
+"""The gate every received message passes before a process sees it: it must decode, fit
+its kind's schema, belong to this run, come from the process that publishes on its key,
+belong to the current recovery epoch, be newer than the last one from that sender on that
+key, and pass the receiving process's own checks (shapes of its task). A message that
+fails is refused with the reason; the guard counts refusals by reason and logs them with
+the key and the sender the message claims. Pure: no Zenoh here, so it is tested alone."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Callable
+
+from bus.codec import CodecError, decode
+from bus.keys import KeySpace, legitimate_sender
+from bus.schema import unwrap
+
+log = logging.getLogger("safehop.bus")
+LOG_FIRST = 20  # refusals logged in full per reason; after that one in LOG_EVERY
+LOG_EVERY = 1000
+
+Check = Callable[[dict], "str | None"]
+
+
+class Refused(ValueError):
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason, self.detail = reason, detail
+
+
+class Guard:
+    def __init__(self, keys: KeySpace, epoch: int = 0):
+        self.keys, self.epoch = keys, epoch
+        self.refused: Counter[str] = Counter()
+        self._last: dict[tuple[str, str], tuple[int, int]] = {}  # (key, sender) -> (epoch, n)
+        self._checks: dict[str, Check] = {}
+
+    def expect(self, key: str, check: Check) -> None:
+        """``check(message)`` returns why a message on ``key`` is unfit for this process
+        (None when it is fit): e.g. the shape of this task's actions."""
+        self._checks[key] = check
+
+    def admit(self, kind: str, peer: str, key: str, payload: bytes) -> dict | None:
+        """The message, or None (refused, counted and logged)."""
+        sender = "?"
+        try:
+            try:
+                value = decode(payload)
+            except CodecError as err:
+                raise Refused("malformed", str(err)) from None
+            try:
+                header, message = unwrap(kind, value)
+            except CodecError as err:
+                raise Refused("schema", str(err)) from None
+            sender = header.sender
+            self._vet(kind, peer, key, header, message)
+        except Refused as err:
+            self._refuse(err, key, sender)
+            return None
+        self._last[(key, sender)] = (header.epoch, header.n)
+        return message
+
+    def _vet(self, kind: str, peer: str, key: str, header, message: dict) -> None:
+        if header.run != self.keys.tag:
+            raise Refused("run", f"run tag {header.run} is not run {self.keys.run}'s")
+        if not legitimate_sender(kind, peer, header.sender):
+            raise Refused("sender", f"{header.sender} does not publish on {kind} keys")
+        # a coordinator's rewind announces the next epoch; nothing else may run ahead
+        if header.epoch < self.epoch or (header.epoch > self.epoch and kind != "ctl"):
+            raise Refused("epoch", f"epoch {header.epoch}, the cluster is in {self.epoch}")
+        last = self._last.get((key, header.sender))
+        if last is not None and (header.epoch, header.n) <= last:
+            raise Refused(
+                "replay",
+                f"message {header.n} of epoch {header.epoch} after {last[1]} of {last[0]}",
+            )
+        check = self._checks.get(key)
+        problem = check(message) if check is not None else None
+        if problem is not None:
+            raise Refused("shape", problem)
+
+    def _refuse(self, err: Refused, key: str, sender: str) -> None:
+        self.refused[err.reason] += 1
+        count = self.refused[err.reason]
+        if count <= LOG_FIRST or count % LOG_EVERY == 0:
+            log.warning(
+                "refused a message on %s from %s (%s refusal %d): %s",
+                key,
+                sender,
+                err.reason,
+                count,
+                err.detail,
+            )
+
+    @property
+    def total_refused(self) -> int:
+        return sum(self.refused.values())
