@@ -13,13 +13,14 @@ from collections.abc import Callable
 
 from bus.codec import CodecError, decode
 from bus.keys import KeySpace, legitimate_sender
-from bus.schema import unwrap
+from bus.schema import Header, unwrap
 
 log = logging.getLogger("safehop.bus")
 LOG_FIRST = 20  # refusals logged in full per reason; after that one in LOG_EVERY
 LOG_EVERY = 1000
+MAX_LEAP = 1 << 12  # the furthest a sender's count may move ahead between two admitted messages
 
-Check = Callable[[dict], "str | None"]
+Check = Callable[[dict, Header], "str | None"]
 
 
 class Refused(ValueError):
@@ -36,8 +37,8 @@ class Guard:
         self._checks: dict[str, Check] = {}
 
     def expect(self, key: str, check: Check) -> None:
-        """``check(message)`` returns why a message on ``key`` is unfit for this process
-        (None when it is fit): e.g. the shape of this task's actions."""
+        """``check(message, header)`` returns why a message on ``key`` is unfit for this
+        process (None when it is fit): e.g. the shape of this task's actions."""
         self._checks[key] = check
 
     def admit(self, kind: str, peer: str, key: str, payload: bytes) -> dict | None:
@@ -74,8 +75,12 @@ class Guard:
                 "replay",
                 f"message {header.n} of epoch {header.epoch} after {last[1]} of {last[0]}",
             )
+        # delivery per key is reliable and in order: a sender's count never leaps ahead,
+        # and one forged leap must not make its real messages look like replays
+        if last is not None and header.epoch == last[0] and header.n > last[1] + MAX_LEAP:
+            raise Refused("replay", f"message {header.n} leaps ahead of {last[1]}")
         check = self._checks.get(key)
-        problem = check(message) if check is not None else None
+        problem = check(message, header) if check is not None else None
         if problem is not None:
             raise Refused("shape", problem)
 

@@ -196,3 +196,26 @@ def columns_problem(message: dict, field: str, columns: int) -> str | None:
     if value is not None and value.shape[1] != columns:
         return f"{field} has {value.shape[1]} columns, this task's {columns}"
     return None
+
+
+def token_check(receiver: int | str, n: int, samples: int):
+    """The receiver's check of the update token (a guard check): a permutation of the n
+    agents, the receiver's turn in it, sent by its predecessor, a factor per sample."""
+
+    def check(msg: dict, header: Header) -> str | None:
+        order, pos, factor = msg["order"], msg["position"], msg.get("factor")
+        if sorted(order) != list(range(n)):
+            return f"order {order!r} is not a permutation of the {n} agents"
+        turn = order[pos] if pos < n else "coordinator"
+        if turn != receiver:
+            return f"position {pos} of order {order} is not {receiver}'s turn"
+        sender = f"node/{order[pos - 1]}" if pos > 0 else "coordinator"
+        if header.sender != sender:
+            return f"the token at position {pos} comes from {sender}, not {header.sender}"
+        if factor is not None and len(factor) != samples:
+            return f"factor has {len(factor)} samples, a rollout {samples}"
+        if (factor is None) != (pos == 0):
+            return "only the first agent's token has no factor"
+        return None
+
+    return check

@@ -10,6 +10,7 @@ import threading
 import time
 
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, run_id_from
+from bus.schema import token_check
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb
 from coordinator.cluster import LocalCluster
@@ -19,7 +20,8 @@ from coordinator.trainer import BaseRunner, episode_stats, train_stats
 
 TRAFFIC_FILE = "traffic.csv"
 SUBSCRIPTIONS_FILE = "subscriptions.json"
-RESOURCES_FILE = "resources.json"  # peak RSS and CPU seconds per process, cumulative
+# per process, cumulative: peak RSS, CPU seconds, and messages refused (by reason)
+RESOURCES_FILE = "resources.json"
 
 
 SIM_REPORT_FIELDS = ("returns", "costs", "traffic")
@@ -37,7 +39,7 @@ def _numbers(values) -> bool:
 
 
 def _report_check(fields: tuple[str, ...]):
-    def check(msg: dict) -> str | None:
+    def check(msg: dict, _header) -> str | None:
         if msg.get("ready"):
             return None
         missing = [f for f in fields if f not in msg]
@@ -66,6 +68,9 @@ class ZenohRunner(BaseRunner):
         self.bus.guard.expect(self.keys.report(SIMULATOR), _report_check(SIM_REPORT_FIELDS))
         for i in range(n):
             self.bus.guard.expect(self.keys.report(i), _report_check(NODE_REPORT_FIELDS))
+        self.bus.guard.expect(
+            self.keys.token(COORDINATOR), token_check(COORDINATOR, n, cfg.steps_per_iteration)
+        )
         for key in [self.keys.report(SIMULATOR), self.keys.token(COORDINATOR)] + [
             self.keys.report(i) for i in range(n)
         ]:
@@ -175,6 +180,7 @@ class ZenohRunner(BaseRunner):
         self._traffic = {SIMULATOR: report["traffic"]}
         self._peak_rss = {SIMULATOR: report.get("peak_rss_mb")}
         self._cpu = {SIMULATOR: report.get("cpu_s")}
+        self._refused = {SIMULATOR: report.get("refused", {})}
         return {**episode_stats(report["returns"], report["costs"]), **report.get("timing", {})}
 
     def train(self) -> dict:
@@ -206,13 +212,21 @@ class ZenohRunner(BaseRunner):
             self._traffic[f"node_{i}"] = report["traffic"]
             self._peak_rss[f"node_{i}"] = report.get("peak_rss_mb")
             self._cpu[f"node_{i}"] = report.get("cpu_s")
+            self._refused[f"node_{i}"] = report.get("refused", {})
         self._traffic[COORDINATOR] = self.bus.traffic.snapshot()
         self._peak_rss[COORDINATOR] = peak_rss_mb()
         self._cpu[COORDINATOR] = cpu_seconds()
+        self._refused[COORDINATOR] = dict(self.bus.guard.refused)
         self._write_traffic(k)
         (self.run_dir.path / RESOURCES_FILE).write_text(
             json.dumps(
-                {"iteration": k, "peak_rss_mb": self._peak_rss, "cpu_s": self._cpu}, indent=2
+                {
+                    "iteration": k,
+                    "peak_rss_mb": self._peak_rss,
+                    "cpu_s": self._cpu,
+                    "refused": self._refused,
+                },
+                indent=2,
             )
         )
         if k == 1:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from bus.keys import COORDINATOR
-from bus.schema import columns_problem, group_problem
+from bus.schema import columns_problem, group_problem, token_check
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb
 from node.algo import compound_factor
@@ -56,7 +56,8 @@ def run_node(
     for j in hood:
         bus.guard.expect(bus.keys.state(j), _state_check(sizes, last_seq, state_dims[j]))
         bus.subscribe(bus.keys.state(j))
-    bus.guard.expect(bus.keys.token(agent), _token_check(agent, len(state_dims), cfg))
+    samples = cfg.rollout_length * cfg.num_envs
+    bus.guard.expect(bus.keys.token(agent), token_check(agent, len(state_dims), samples))
     bus.subscribe(bus.keys.token(agent))
     bus.subscribe(bus.keys.ctl("stop"))
     bus.declare_alive("node", agent)
@@ -64,28 +65,12 @@ def run_node(
 
 
 def _state_check(sizes: list[int], last_seq: int, dim: int):
-    def check(msg: dict) -> str | None:
+    def check(msg: dict, _header) -> str | None:
         return (
             group_problem(msg, sizes, last_seq)
             or columns_problem(msg, "state", dim)
             or columns_problem(msg, "final", dim)
         )
-
-    return check
-
-
-def _token_check(agent: int, n: int, cfg):
-    samples = cfg.rollout_length * cfg.num_envs
-
-    def check(msg: dict) -> str | None:
-        order, pos, factor = msg["order"], msg["position"], msg.get("factor")
-        if sorted(order) != list(range(n)):
-            return f"order {order!r} is not a permutation of the {n} agents"
-        if pos >= n or order[pos] != agent:
-            return f"position {pos} of order {order} is not agent {agent}'s turn"
-        if factor is not None and len(factor) != samples:
-            return f"factor has {len(factor)} samples, a rollout {samples}"
-        return None
 
     return check
 

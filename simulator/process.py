@@ -83,7 +83,7 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
 
 
 def _action_check(sizes: list[int], last_seq: int, dim: int):
-    def check(msg: dict) -> str | None:
+    def check(msg: dict, _header) -> str | None:
         return group_problem(msg, sizes, last_seq) or columns_problem(msg, "action", dim)
 
     return check

@@ -32,6 +32,8 @@ def test_a_well_formed_message_is_admitted_once():
     assert admit(guard, wire(action(seq=1), n=1)) is None  # the same message again
     assert admit(guard, wire(action(seq=0), n=0)) is None  # an old one replayed
     assert guard.refused == {"replay": 2}
+    assert admit(guard, wire(action(seq=2), n=10**6)) is None  # a forged leap ahead
+    assert admit(guard, wire(action(seq=2), n=2))["seq"] == 2  # ... blocks nothing
 
 
 @pytest.mark.parametrize(
@@ -66,7 +68,7 @@ def test_stale_epochs_are_refused_but_a_rewind_may_announce_the_next():
 
 def test_the_receivers_own_check_refuses_wrong_shapes():
     guard = Guard(KEYS)
-    guard.expect(KEY, lambda m: None if m["action"].shape[1] == 4 else "wrong action dim")
+    guard.expect(KEY, lambda m, h: None if m["action"].shape[1] == 4 else "wrong action dim")
     assert admit(guard, wire(action(cols=5))) is None
     assert guard.refused == {"shape": 1}
     assert admit(guard, wire(action(cols=4))) is not None  # the refused one left no trace
