@@ -237,7 +237,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--run", required=True, help="the run id (the run directory's name)")
         if name == "node":
             p.add_argument("--agent", type=int, required=True)
-            p.add_argument("--save-dir", help="write this learner's state here every iteration")
+        p.add_argument(
+            "--save-dir",
+            help="keep this process's state of every iteration here (a restarted process "
+            "resumes from it: give it the same directory)",
+        )
         p.set_defaults(func=_cmd_process, role=name)
     return parser
 

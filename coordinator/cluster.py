@@ -50,10 +50,12 @@ class LocalCluster:
     def __init__(self, log_dir: Path):
         self.log_dir = log_dir
         self.children: dict[str, subprocess.Popen] = {}
+        self._specs: dict[str, tuple[list[str], int]] = {}
 
     def spawn(self, name: str, args: list[str], nice: int = 0) -> None:
         """Start ``safehop ARGS`` as child ``name``; ``nice`` > 0 lowers its priority (it
         sets that niceness itself, first thing)."""
+        self._specs[name] = (args, nice)
         log = (self.log_dir / f"{name}.log").open("ab")
         env = {**os.environ, PARENT_ENV: str(os.getpid()), NICE_ENV: str(nice)}
         self.children[name] = subprocess.Popen(
@@ -65,11 +67,21 @@ class LocalCluster:
         )
         log.close()
 
-    def check(self) -> None:
-        """Raise if a child has exited with an error (with the end of its log)."""
+    def restart(self, name: str) -> None:
+        """Start child ``name`` again with its arguments (killing it first if it still runs,
+        e.g. hung); its log goes on in the same file."""
+        proc = self.children[name]
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        self.spawn(name, *self._specs[name])
+
+    def check(self, killed_ok: bool = False) -> None:
+        """Raise if a child has exited with an error (with the end of its log); with
+        ``killed_ok``, a child killed by a signal is left to crash recovery."""
         for name, proc in self.children.items():
             code = proc.poll()
-            if code not in (None, 0):
+            if code not in (None, 0) and not (killed_ok and code < 0):
                 tail = (self.log_dir / f"{name}.log").read_text(errors="replace")[-1500:]
                 raise ChildFailed(
                     f"{name} exited with status {code}; end of "

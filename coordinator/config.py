@@ -72,6 +72,9 @@ class RunConfig:
     # local cluster: the nodes run this much nicer than the simulator, whose physics is the
     # bottleneck, so that their inference and critic updates fill the CPU it leaves free
     node_niceness: int = 10
+    # crash recovery: how many times a run may rewind to its last checkpoint after losing a
+    # process (killed, or hung past the liveliness lease) before it gives up; 0 fails at once
+    max_restarts: int = 3
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     # ---------------------------------------------------------------- derived
@@ -136,6 +139,8 @@ class RunConfig:
                 f"rollout_length = {self.steps_per_iteration}); use e.g. "
                 f"{max(1, round(self.steps / self.steps_per_iteration)) * self.steps_per_iteration}"
             )
+        if self.max_restarts < 0:
+            raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
         if not 0 <= self.node_niceness <= 19:
             raise ConfigError(f"node_niceness must lie in 0..19, got {self.node_niceness}")
         for name in ("startup_timeout_s", "step_timeout_s", "train_timeout_s"):

@@ -9,6 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
+from bus.control import START, Position
 from bus.keys import KeySpace, sender
 from bus.session import Bus
 from coordinator.cluster import die_with_parent
@@ -37,15 +38,19 @@ def run_process(args: argparse.Namespace) -> int:
                 bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
                 where=f"config of run {args.run}",
             )
+            position = Position.from_bytes(bus.fetch(keys.ctl("position"), CONFIG_FETCH_TIMEOUT_S))
+            where = "" if position == START else f", resuming after iteration {position.iteration}"
             print(
-                f"{name}: run {args.run}, task {cfg.task}, connected to {args.connect}", flush=True
+                f"{name}: run {args.run}, task {cfg.task}, connected to {args.connect}{where}",
+                flush=True,
             )
+            save_dir = Path(args.save_dir) if args.save_dir else None
             if args.role == "sim":
                 from simulator.process import run_simulator
 
-                run_simulator(bus, cfg, wait_start=cfg.startup_timeout_s)
+                run_simulator(bus, cfg, cfg.startup_timeout_s, save_dir, position)
             else:
-                _node(bus, cfg, args)
+                _node(bus, cfg, args, save_dir, position)
     except (TimeoutError, ConnectionError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         return 1
@@ -53,7 +58,7 @@ def run_process(args: argparse.Namespace) -> int:
     return 0
 
 
-def _node(bus: Bus, cfg, args: argparse.Namespace) -> None:
+def _node(bus: Bus, cfg, args: argparse.Namespace, save_dir: Path | None, position) -> None:
     from node.process import run_node
 
     task = make_task(cfg.task)
@@ -62,7 +67,6 @@ def _node(bus: Bus, cfg, args: argparse.Namespace) -> None:
     graph = make_graph(task, cfg.graph)
     hood = graph.neighbourhood(args.agent, cfg.resolved_kappa(graph.diameter))
     info = task_info(task.name)
-    save_dir = Path(args.save_dir) if args.save_dir else None
     run_node(
         bus,
         args.agent,
@@ -73,4 +77,5 @@ def _node(bus: Bus, cfg, args: argparse.Namespace) -> None:
         cfg.episode_length or task.episode_length,
         cfg.preset_spec.scheme == "sequential",
         save_dir,
+        position,
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from coordinator.config import ConfigError, RunConfig
+from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
 from coordinator.trainer import BaseRunner, InprocRunner
 from coordinator.zenoh_runner import LocalClusterRunner
@@ -19,11 +19,6 @@ def start_run(cfg: RunConfig, run_dir: str | Path) -> BaseRunner:
 
 def resume_run(run_dir: str | Path, steps: int | None = None) -> BaseRunner:
     rd, cfg = RunDir.open_existing(run_dir)
-    if cfg.transport != "inproc":
-        raise ConfigError(
-            f"cannot resume {run_dir}: resuming a {cfg.transport} run comes with "
-            "crash recovery (not built yet); only inproc runs resume today"
-        )
     if steps is not None:
         cfg = replace(cfg, steps=steps).validate()
     runner = RUNNERS[cfg.transport](cfg, rd)

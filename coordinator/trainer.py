@@ -47,6 +47,14 @@ class BaseRunner:
 
     # -------------------------------------------------------------- shared
 
+    def iterate(self) -> tuple[dict, float]:
+        """One iteration: its metrics and the seconds its rollout took."""
+        start = time.perf_counter()
+        stats = self.collect()
+        rollout = time.perf_counter() - start
+        stats.update(self.train())
+        return stats, rollout
+
     def draw_order(self) -> list[int]:
         n = self.task.n_agents
         if self.cfg.order == "fixed":
@@ -82,9 +90,7 @@ class BaseRunner:
         try:
             while self.iteration < total:
                 start = time.perf_counter()
-                stats = self.collect()
-                rollout = time.perf_counter() - start
-                stats.update(self.train())
+                stats, rollout = self.iterate()
                 self.iteration += 1
                 wall = time.perf_counter() - start
                 row = {

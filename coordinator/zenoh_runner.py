@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 import threading
 import time
 
+from bus.control import START, Position
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, run_id_from
 from bus.schema import token_check
 from bus.session import Bus
@@ -60,6 +62,9 @@ class ZenohRunner(BaseRunner):
         self.bus = Bus(self.keys, "router", cfg.endpoint, admin=True, sender=COORDINATOR)
         self._closed = False
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
+        self.position = START  # recovery epoch and the iteration every process starts after
+        self.restarts = 0
+        self.bus.serve(self.keys.ctl("position"), lambda: self.position.to_bytes())
         self.alive: set[str] = set()
         self.lost: list[str] = []
         self._alive_lock = threading.Lock()
@@ -100,9 +105,10 @@ class ZenohRunner(BaseRunner):
         """Start the simulator and every node as child processes (the local cluster)."""
         self.cluster = LocalCluster(self.run_dir.path / "logs")
         common = ["--connect", self.cfg.endpoint, "--run", self.keys.run]
-        self.cluster.spawn("sim", ["sim", *common])
-        nodes = self.run_dir.path / "nodes"
+        sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
+        sim_dir.mkdir(exist_ok=True)
         nodes.mkdir(exist_ok=True)
+        self.cluster.spawn("sim", ["sim", *common, "--save-dir", str(sim_dir)])
         for i in range(self.task.n_agents):
             self.cluster.spawn(
                 f"node_{i}",
@@ -130,22 +136,79 @@ class ZenohRunner(BaseRunner):
         self.started = True
         self.bus.put(self.keys.ctl("start"), {"run": self.keys.run})
 
+    @property
+    def can_recover(self) -> bool:
+        return self.restarts < self.cfg.max_restarts
+
     def _check(self) -> None:
         if self.cluster is not None:
-            self.cluster.check()
+            self.cluster.check(killed_ok=self.can_recover)
         with self._alive_lock:
             lost = bool(self.lost)
         if lost and self.cluster is not None:
             # a child that failed closes its session (and so loses its token) just before
             # it exits: give it a moment, so that its own error is what gets reported
             self.cluster.wait(timeout=2.0, any_exit=True)
-            self.cluster.check()
+            self.cluster.check(killed_ok=self.can_recover)
         with self._alive_lock:
             if self.lost:
                 raise ProcessLost(
                     f"coordinator: lost {', '.join(self.lost)} (its liveliness "
                     "token vanished: the process died or hung)"
                 )
+
+    # -------------------------------------------------------------- crash recovery
+
+    def iterate(self) -> tuple[dict, float]:
+        """One iteration; when a process is lost, rewind the cluster to the last complete
+        checkpoint (this runner's ``iteration``) and do the iteration again."""
+        order_rng = self.order_rng.bit_generator.state
+        while True:
+            try:
+                return super().iterate()
+            except ProcessLost as lost:
+                if not self.can_recover:
+                    raise ProcessLost(
+                        f"{lost} after {self.restarts} restart(s) (max_restarts "
+                        f"{self.cfg.max_restarts})"
+                    ) from None
+                self.order_rng.bit_generator.state = order_rng
+                self._recover(lost)
+
+    def _recover(self, lost: ProcessLost) -> None:
+        self.restarts += 1
+        with self._alive_lock:
+            names, self.lost = list(self.lost), []
+        self.position = Position(self.position.epoch + 1, self.iteration)
+        self.bus.epoch = self.position.epoch
+        self._stash.clear()
+        print(
+            f"{lost}; rewinding the cluster to iteration {self.iteration} (epoch "
+            f"{self.position.epoch}, restart {self.restarts} of {self.cfg.max_restarts})",
+            file=sys.stderr,
+            flush=True,
+        )
+        self.bus.put(
+            self.keys.ctl("rewind"),
+            {"epoch": self.position.epoch, "iteration": self.position.iteration},
+        )
+        if self.cluster is not None:
+            for name in names:
+                role, ident = name.split("/")
+                self.cluster.restart("sim" if role == SIMULATOR else f"node_{ident}")
+        waiting = set(self.expected)
+        deadline = time.monotonic() + self.cfg.startup_timeout_s
+        while waiting:
+            left = deadline - time.monotonic()
+            _, peer, _ = self._wait(
+                lambda kind, peer, m: (
+                    kind == "report" and m.get("ready") and m["epoch"] == self.position.epoch
+                ),
+                f"ready from {', '.join(sorted(waiting))} (epoch {self.position.epoch})",
+                max(left, 0.0),
+            )
+            waiting.discard(f"{SIMULATOR}/0" if peer == SIMULATOR else f"node/{peer}")
+        self.bus.put(self.keys.ctl("start"), {"run": self.keys.run, "epoch": self.position.epoch})
 
     def _wait(self, want, what: str, timeout: float) -> tuple[str, str, dict]:
         """Next message satisfying ``want``; others are kept for later waits."""
@@ -270,7 +333,10 @@ class ZenohRunner(BaseRunner):
         return {"node_zids": dict(self.node_zids)}  # learners checkpoint in their own process
 
     def load_runner_state(self, state: dict) -> None:
-        raise NotImplementedError("resuming a zenoh run is not supported yet")
+        """A restarted coordinator: its fresh processes load their state of the
+        checkpoint's iteration."""
+        self.node_zids = dict(state.get("node_zids", {}))
+        self.position = Position(0, self.iteration)
 
     def run(self, progress: bool = True) -> list[dict]:
         try:

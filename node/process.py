@@ -14,12 +14,14 @@ it is done the node reports its losses, λ and traffic counters and saves its ch
 from __future__ import annotations
 
 import copy
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from bus.control import START, Position, Rewind, iteration_file, keep_latest, rewind_from
 from bus.keys import COORDINATOR
 from bus.schema import columns_problem, group_problem, token_check
 from bus.session import Bus
@@ -39,18 +41,11 @@ def run_node(
     episode_length: int,
     sequential: bool,
     save_dir: Path | None = None,
+    position: Position = START,
 ) -> None:
+    """Run agent ``agent`` from ``position`` to the end; on a rewind, reload the state of
+    the iteration it names and run again from there."""
     torch.set_num_threads(cfg.torch_threads)
-    learner = Learner(
-        agent,
-        sum(state_dims[j] for j in hood),
-        action_dim,
-        cfg.learner_config(),
-        seed=cfg.seed * 10_000 + agent,
-        rollout_steps=cfg.rollout_length,
-        num_envs=cfg.num_envs,
-        episode_length=episode_length,
-    )
     sizes = [c.stop - c.start for c in group_slices(cfg.num_envs, cfg.env_groups)]
     last_seq = cfg.iterations * cfg.rollout_length
     for j in hood:
@@ -60,8 +55,51 @@ def run_node(
     bus.guard.expect(bus.keys.token(agent), token_check(agent, len(state_dims), samples))
     bus.subscribe(bus.keys.token(agent))
     bus.subscribe(bus.keys.ctl("stop"))
+    bus.subscribe(bus.keys.ctl("rewind"))
     bus.declare_alive("node", agent)
-    _Node(bus, learner, cfg, hood, sequential, save_dir).run()
+    obs_dim = sum(state_dims[j] for j in hood)
+    while True:
+        learner = Learner(
+            agent,
+            obs_dim,
+            action_dim,
+            cfg.learner_config(),
+            seed=cfg.seed * 10_000 + agent,
+            rollout_steps=cfg.rollout_length,
+            num_envs=cfg.num_envs,
+            episode_length=episode_length,
+        )
+        if position.iteration > 0:
+            learner.load_state_dict(_load(save_dir, agent, position.iteration))
+        bus.epoch = position.epoch
+        node = _Node(bus, learner, cfg, hood, sequential, save_dir, position.iteration)
+        if position.epoch > 0:
+            bus.put(bus.keys.report(agent), {"iteration": position.iteration, **_ready(bus)})
+        try:
+            node.run()
+            return
+        except Rewind as rewind:
+            print(f"node {agent}: {rewind}", flush=True)
+            position = rewind.position
+
+
+def _ready(bus: Bus) -> dict:
+    return {"epoch": bus.epoch, "ready": True}
+
+
+def _load(save_dir: Path | None, agent: int, iteration: int) -> dict:
+    if save_dir is None:
+        raise ValueError(
+            f"node {agent}: the run resumes at iteration {iteration}, but this node has no "
+            "--save-dir to load its state from; start it with the --save-dir it had"
+        )
+    path = iteration_file(save_dir, f"agent_{agent}", iteration, "pt")
+    if not path.is_file():
+        raise ValueError(
+            f"node {agent}: the run resumes at iteration {iteration}, but {path} is missing "
+            f"(is --save-dir {save_dir} the directory this node saved to?)"
+        )
+    return torch.load(path, weights_only=False)
 
 
 def _state_check(sizes: list[int], last_seq: int, dim: int):
@@ -76,8 +114,11 @@ def _state_check(sizes: list[int], last_seq: int, dim: int):
 
 
 class _Node:
-    def __init__(self, bus: Bus, learner: Learner, cfg, hood, sequential: bool, save_dir):
+    def __init__(
+        self, bus: Bus, learner: Learner, cfg, hood, sequential: bool, save_dir, first: int
+    ):
         self.bus, self.learner, self.cfg = bus, learner, cfg
+        self.first = first  # the iteration it starts after (its state is loaded)
         self.agent, self.hood = learner.agent, hood
         self.sequential, self.save_dir = sequential, save_dir
         self.slices = group_slices(cfg.num_envs, cfg.env_groups)
@@ -89,8 +130,9 @@ class _Node:
         total = cfg.iterations * T
         prev: list[tuple | None] = [None] * len(self.slices)  # (inputs, action, logp) per group
         inputs: list[np.ndarray] = [np.empty(0)] * len(self.slices)
-        for seq in range(total + 1):
-            boundary = seq > 0 and seq % T == 0
+        start = self.first * T
+        for seq in range(start, total + 1):
+            boundary = seq > start and seq % T == 0
             # twice the simulator's wait: when a peer stalls, the simulator (which knows who
             # is missing) gives up first and names it
             wait = cfg.train_timeout_s if seq % T == 0 else 2 * cfg.step_timeout_s
@@ -164,8 +206,7 @@ class _Node:
         pending, self.unreported = self.unreported, None
         stats = {**self.learner.finish_critics(), **pending["stats"]}
         if self.save_dir is not None:
-            state = self.learner.state_dict(actor_state=pending["actor_state"])
-            torch.save(state, self.save_dir / f"agent_{self.agent}.pt")
+            self._save(pending["iteration"], pending["actor_state"])
         self.bus.put(
             self.bus.keys.report(self.agent),
             {
@@ -178,6 +219,19 @@ class _Node:
                 "refused": dict(self.bus.guard.refused),
             },
         )
+
+    def _save(self, iteration: int, actor_state: dict) -> None:
+        """This iteration's state (for a rewind) and, as agent_i.pt, the latest one."""
+        stem = f"agent_{self.agent}"
+        path = iteration_file(self.save_dir, stem, iteration, "pt")
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.learner.state_dict(actor_state=actor_state), tmp)
+        os.replace(tmp, path)
+        latest = self.save_dir / f"{stem}.pt.tmp"
+        latest.unlink(missing_ok=True)
+        os.link(path, latest)
+        os.replace(latest, self.save_dir / f"{stem}.pt")
+        keep_latest(self.save_dir, stem, "pt")
 
 
 class _Inbox:
@@ -207,6 +261,8 @@ class _Inbox:
             self.tokens[int(msg["iteration"])] = msg
         elif kind == "ctl" and peer == "stop":
             raise SystemExit("node: stopped by the coordinator")
+        elif kind == "ctl" and peer == "rewind" and msg.get("epoch", -1) > self.bus.epoch:
+            raise rewind_from(msg)
 
     def states(self, seq: int, group: int, timeout: float) -> dict[int, dict]:
         deadline = time.monotonic() + timeout

@@ -9,42 +9,76 @@ group's states. After every rollout it reports the finished episodes.
 
 from __future__ import annotations
 
+import os
+import pickle
 import time
+from pathlib import Path
 
 import numpy as np
 
+from bus.control import START, Position, Rewind, iteration_file, keep_latest, rewind_from
 from bus.keys import SIMULATOR
 from bus.schema import columns_problem, group_problem
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb
 from simulator.env import make_groups
 
+SIM_STATE = "sim"  # per-iteration env state files: sim.it<k>.pkl
+
 
 class MissingActionError(TimeoutError):
     pass
 
 
-def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
-    """``cfg`` is a coordinator RunConfig (duck-typed: this room does not import it)."""
-    groups = make_groups(cfg.task, cfg.num_envs, cfg.env_groups, cfg.cost_mode, cfg.episode_length)
-    n, T = groups[0].n_agents, cfg.rollout_length
-    total = cfg.iterations * T
+def run_simulator(
+    bus: Bus, cfg, wait_start: float, save_dir: Path | None = None, position: Position = START
+) -> None:
+    """``cfg`` is a coordinator RunConfig (duck-typed: this room does not import it). Runs
+    from ``position`` to the end; on a rewind, reloads the envs of the iteration it names
+    and runs again from there."""
+    groups = _groups(cfg)
+    n, total = groups[0].n_agents, cfg.iterations * cfg.rollout_length
     sizes = [e.num_envs for e in groups]
     for i in range(n):
         check = _action_check(sizes, total - 1, groups[0].action_dims[i])
         bus.guard.expect(bus.keys.action(i), check)
         bus.subscribe_pull(bus.keys.action(i))
-    bus.subscribe(bus.keys.ctl("stop"))
-    bus.subscribe(bus.keys.ctl("start"))
+    for name in ("stop", "start", "rewind"):
+        bus.subscribe(bus.keys.ctl(name))
     bus.declare_alive(SIMULATOR, 0)
-    _wait_ctl(bus, "start", wait_start)
+    while True:
+        try:
+            if position.iteration > 0:
+                _load(groups, save_dir, position.iteration)
+            bus.epoch = position.epoch
+            if position.epoch > 0:
+                ready = {"iteration": position.iteration, "epoch": bus.epoch, "ready": True}
+                bus.put(bus.keys.report(SIMULATOR), ready)
+            _wait_ctl(bus, "start", wait_start)
+            _simulate(bus, cfg, groups, position.iteration, save_dir)
+            _wait_ctl(bus, "stop", cfg.train_timeout_s)
+            return
+        except Rewind as rewind:
+            print(f"simulator: {rewind}", flush=True)
+            position, groups = rewind.position, _groups(cfg)
+
+
+def _groups(cfg) -> list:
+    return make_groups(cfg.task, cfg.num_envs, cfg.env_groups, cfg.cost_mode, cfg.episode_length)
+
+
+def _simulate(bus: Bus, cfg, groups: list, first: int, save_dir: Path | None) -> None:
+    """The rollouts of iterations first + 1 .. the last, in lock-step with the nodes."""
+    n, T = groups[0].n_agents, cfg.rollout_length
+    total = cfg.iterations * T
     actions = _ActionInbox(bus, n)
     for g, env in enumerate(groups):
-        _publish_states(bus, 0, g, env.reset(cfg.seed), None)
+        states = env.reset(cfg.seed) if first == 0 else env.states()
+        _publish_states(bus, first * T, g, states, None)
     returns: list[float] = []
     costs: list[list[float]] = [[] for _ in range(n)]
     clock = _StepClock()
-    for seq in range(total):
+    for seq in range(first * T, total):
         # the groups in turn: while group g steps, the nodes act on group g + 1
         boundary = seq % T == 0  # these waits span a training phase
         timeout = cfg.train_timeout_s if boundary else cfg.step_timeout_s
@@ -60,6 +94,8 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
             for i in range(n):
                 costs[i] += result.episode_costs[i, done].tolist()
         if (seq + 1) % T == 0:
+            if save_dir is not None:
+                _save(groups, save_dir, (seq + 1) // T)
             bus.put(
                 bus.keys.report(SIMULATOR),
                 {
@@ -79,7 +115,26 @@ def run_simulator(bus: Bus, cfg, wait_start: float) -> None:
             returns, costs = [], [[] for _ in range(n)]
             for e in groups:
                 e.physics_s = 0.0
-    _wait_ctl(bus, "stop", cfg.train_timeout_s)
+
+
+def _save(groups: list, save_dir: Path, iteration: int) -> None:
+    """The envs at the end of this iteration's rollout: where a rewind to it starts."""
+    path = iteration_file(save_dir, SIM_STATE, iteration, "pkl")
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps([e.get_state() for e in groups]))
+    os.replace(tmp, path)
+    keep_latest(save_dir, SIM_STATE, "pkl")
+
+
+def _load(groups: list, save_dir: Path | None, iteration: int) -> None:
+    path = None if save_dir is None else iteration_file(save_dir, SIM_STATE, iteration, "pkl")
+    if path is None or not path.is_file():
+        raise ValueError(
+            f"simulator: the run resumes at iteration {iteration}, but its env state "
+            f"({path or 'no --save-dir given'}) is missing; start it with the --save-dir it had"
+        )
+    for env, state in zip(groups, pickle.loads(path.read_bytes())):
+        env.load_state(state)
 
 
 def _action_check(sizes: list[int], last_seq: int, dim: int):
@@ -179,18 +234,27 @@ class _ActionInbox:
 
     def _check_stop(self) -> None:
         item = self.bus.poll()
-        if item is not None and item[0] == "ctl" and item[1] == "stop":
-            raise SystemExit("simulator: stopped by the coordinator")
+        if item is not None and item[0] == "ctl":
+            _on_ctl(self.bus, item[1], item[2])
+
+
+def _on_ctl(bus: Bus, name: str, msg: dict) -> None:
+    if name == "stop":
+        raise SystemExit("simulator: stopped by the coordinator")
+    if name == "rewind" and msg.get("epoch", -1) > bus.epoch:
+        raise rewind_from(msg)
 
 
 def _wait_ctl(bus: Bus, name: str, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while True:
         try:
-            kind, peer, _ = bus.recv(max(0.0, deadline - time.monotonic()))
+            kind, peer, msg = bus.recv(max(0.0, deadline - time.monotonic()))
         except TimeoutError:
             raise TimeoutError(
                 f"simulator: no {name} from the coordinator within {timeout:.0f} s"
             ) from None
-        if kind == "ctl" and peer in (name, "stop"):  # a stop ends any wait
+        if kind == "ctl" and peer == name:
             return
+        if kind == "ctl":  # a stop ends any wait, a rewind starts over
+            _on_ctl(bus, peer, msg)
