@@ -26,7 +26,11 @@ PULL_CAPACITY = 1 << 16
 PULL_PAUSE_S = (2e-5, 1e-3)  # polling back-off of ``take``: first and longest pause
 
 
-def make_config(mode: str, endpoint: str, admin: bool = False) -> zenoh.Config:
+def make_config(
+    mode: str, endpoint: str, admin: bool = False, extra: dict | None = None
+) -> zenoh.Config:
+    """``extra``: further settings as {json5 path: value}, e.g. the access control and
+    credentials that deploy/security.py writes."""
     if mode not in ("router", "client"):
         raise ValueError(f"zenoh mode must be router or client, not {mode!r}")
     conf = zenoh.Config()
@@ -41,6 +45,11 @@ def make_config(mode: str, endpoint: str, admin: bool = False) -> zenoh.Config:
     else:
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
         conf.insert_json5("connect/timeout_ms", "30000")
+    for path, value in (extra or {}).items():
+        try:
+            conf.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as err:
+            raise ValueError(f"zenoh setting {path}: {err}") from None
     return conf
 
 
@@ -57,10 +66,11 @@ class Bus:
         endpoint: str = DEFAULT_ENDPOINT,
         admin: bool = False,
         sender: str = "?",
+        extra: dict | None = None,
     ):
         self.keys, self.mode, self.endpoint, self.sender = keys, mode, endpoint, sender
         try:
-            self.session = zenoh.open(make_config(mode, endpoint, admin))
+            self.session = zenoh.open(make_config(mode, endpoint, admin, extra))
         except zenoh.ZError as err:
             raise ConnectionError(
                 f"cannot open a zenoh {mode} session on {endpoint}: {err}"

@@ -99,6 +99,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 "run_dir",
                 "num_envs",
                 "rollout_length",
+                "secure",
             )
             if getattr(args, k) is not None
         ] + (["--set"] if args.set else [])
@@ -119,6 +120,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "rollout_length": args.rollout_length,
             "transport": args.transport,
             "endpoint": args.endpoint,
+            "secure": args.secure,
             **_parse_set(args.set),
         }
         cfg = load_config(args.config, overrides)
@@ -140,13 +142,23 @@ def _cmd_coordinator(args: argparse.Namespace) -> int:
     from coordinator.rundir import RunDir
     from coordinator.zenoh_runner import ZenohRunner
 
-    overrides = {"endpoint": args.endpoint, "transport": "zenoh", **_parse_set(args.set)}
+    overrides = {
+        "endpoint": args.endpoint,
+        "transport": "zenoh",
+        "secure": args.secure,
+        **_parse_set(args.set),
+    }
     cfg = load_config(args.config, overrides)
     runner = ZenohRunner(cfg, RunDir.create(args.run_dir, cfg))
     print(
-        f"coordinator for run {runner.keys.run} listening on {cfg.endpoint}; start "
+        f"coordinator for run {runner.keys.run} listening on {runner.endpoint}; start "
         f"`safehop sim` and {runner.task.n_agents} x `safehop node` with --connect "
-        f"{cfg.endpoint} --run {runner.keys.run}",
+        f"{runner.endpoint} --run {runner.keys.run}"
+        + (
+            f" --credentials {runner.secure_dir}/NAME.json (NAME: sim, node_0, ...)"
+            if cfg.secure != "off"
+            else ""
+        ),
         flush=True,
     )
     runner.run(progress=not args.no_progress)
@@ -178,6 +190,17 @@ def _cmd_traffic(args: argparse.Namespace) -> int:
 def _default_run_dir(cfg) -> str:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return f"runs/{cfg.task}-{cfg.preset}-s{cfg.seed}-{stamp}"
+
+
+def _secure_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--secure",
+        nargs="?",
+        const="usrpwd",
+        choices=("usrpwd", "mtls"),
+        help="enforce the kappa-hop limits at the router: access control from the graph, "
+        "a password per process (usrpwd, the default) or certificates (mtls)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -213,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="any config field, e.g. learner.actor_lr=3e-4 or episode_length=200",
     )
     p.add_argument("--no-progress", action="store_true")
+    _secure_argument(p)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser(
@@ -225,6 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--endpoint", help="listen on tcp/HOST:PORT (default tcp/127.0.0.1:7447)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-progress", action="store_true")
+    _secure_argument(p)
     p.set_defaults(func=_cmd_coordinator)
     p = sub.add_parser("traffic", help="measured traffic per agent against the model")
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
@@ -241,6 +266,11 @@ def build_parser() -> argparse.ArgumentParser:
             "--save-dir",
             help="keep this process's state of every iteration here (a restarted process "
             "resumes from it: give it the same directory)",
+        )
+        p.add_argument(
+            "--credentials",
+            metavar="FILE",
+            help="this process's credentials for a secure run (RUN_DIR/secure/NAME.json)",
         )
         p.set_defaults(func=_cmd_process, role=name)
     return parser

@@ -75,6 +75,9 @@ class RunConfig:
     # crash recovery: how many times a run may rewind to its last checkpoint after losing a
     # process (killed, or hung past the liveliness lease) before it gives up; 0 fails at once
     max_restarts: int = 3
+    # enforced limits at the router: "off", "usrpwd" (access control by user name, a fresh
+    # password per process) or "mtls" (access control by certificate common name, over TLS)
+    secure: str = "off"
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     # ---------------------------------------------------------------- derived
@@ -139,6 +142,8 @@ class RunConfig:
                 f"rollout_length = {self.steps_per_iteration}); use e.g. "
                 f"{max(1, round(self.steps / self.steps_per_iteration)) * self.steps_per_iteration}"
             )
+        if self.secure not in ("off", "usrpwd", "mtls"):
+            raise ConfigError(f"secure must be off, usrpwd or mtls, not {self.secure!r}")
         if self.max_restarts < 0:
             raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
         if not 0 <= self.node_niceness <= 19:

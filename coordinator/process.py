@@ -14,6 +14,7 @@ from bus.keys import KeySpace, sender
 from bus.session import Bus
 from coordinator.cluster import die_with_parent
 from coordinator.config import config_from_toml
+from deploy.security import load_fragment
 from simulator.catalog import task_info
 from simulator.graph import make_graph
 from simulator.tasks import make_task
@@ -33,7 +34,8 @@ def run_process(args: argparse.Namespace) -> int:
     name = "simulator" if args.role == "sim" else f"node {args.agent}"
     try:
         who = sender("sim") if args.role == "sim" else sender("node", args.agent)
-        with Bus(keys, "client", args.connect, sender=who) as bus:
+        extra = load_fragment(args.credentials) if args.credentials else None
+        with Bus(keys, "client", args.connect, sender=who, extra=extra) as bus:
             cfg = config_from_toml(
                 bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
                 where=f"config of run {args.run}",

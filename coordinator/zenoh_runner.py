@@ -19,11 +19,13 @@ from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
 from coordinator.trainer import BaseRunner, episode_stats, train_stats
+from deploy import security
 
 TRAFFIC_FILE = "traffic.csv"
 SUBSCRIPTIONS_FILE = "subscriptions.json"
 # per process, cumulative: peak RSS, CPU seconds, and messages refused (by reason)
 RESOURCES_FILE = "resources.json"
+SECURE_DIR = "secure"  # credentials and the router's access control of a --secure run
 
 
 SIM_REPORT_FIELDS = ("returns", "costs", "traffic")
@@ -59,7 +61,11 @@ class ZenohRunner(BaseRunner):
     def __init__(self, cfg: RunConfig, run_dir: RunDir, run_id: str | None = None):
         super().__init__(cfg, run_dir)
         self.keys = KeySpace(run_id or run_id_from(run_dir.path.name))
-        self.bus = Bus(self.keys, "router", cfg.endpoint, admin=True, sender=COORDINATOR)
+        self.endpoint = cfg.endpoint
+        extra = self._secure_router() if cfg.secure != "off" else None
+        self.bus = Bus(
+            self.keys, "router", self.endpoint, admin=True, sender=COORDINATOR, extra=extra
+        )
         self._closed = False
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
         self.position = START  # recovery epoch and the iteration every process starts after
@@ -88,6 +94,34 @@ class ZenohRunner(BaseRunner):
     # -------------------------------------------------------------- processes
 
     @property
+    def secure_dir(self):
+        return self.run_dir.path / SECURE_DIR
+
+    def _secure_router(self) -> dict:
+        """Credentials for every process and the router's access control, from the graph
+        and κ of this run (deploy/security.py); the router's fragment is kept in
+        secure/router.json for reference."""
+        names = security.process_names(self.task.n_agents)
+        if self.cfg.secure == "usrpwd":
+            subjects = security.write_usrpwd(self.secure_dir, names, self.keys.run)
+            router = security.usrpwd_router(self.secure_dir)
+        else:
+            host = self.endpoint.partition("/")[2].rsplit(":", 1)[0]
+            hosts = sorted({host, "localhost", "127.0.0.1"})
+            subjects = security.write_certificates(self.secure_dir, names, hosts)
+            router = security.mtls_router(self.secure_dir)
+            self.endpoint = security.tls_endpoint(self.endpoint)
+        acl = security.access_control(self.keys, self.neighbourhoods, subjects)
+        fragment = {**router, "access_control": acl}
+        (self.secure_dir / "router.json").write_text(json.dumps(fragment, indent=2))
+        return fragment
+
+    def credentials_args(self, name: str) -> list[str]:
+        if self.cfg.secure == "off":
+            return []
+        return ["--credentials", str(self.secure_dir / f"{name}.json")]
+
+    @property
     def expected(self) -> list[str]:
         return [f"{SIMULATOR}/0"] + [f"node/{i}" for i in range(self.task.n_agents)]
 
@@ -104,15 +138,26 @@ class ZenohRunner(BaseRunner):
     def launch_local(self) -> None:
         """Start the simulator and every node as child processes (the local cluster)."""
         self.cluster = LocalCluster(self.run_dir.path / "logs")
-        common = ["--connect", self.cfg.endpoint, "--run", self.keys.run]
+        common = ["--connect", self.endpoint, "--run", self.keys.run]
         sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
         sim_dir.mkdir(exist_ok=True)
         nodes.mkdir(exist_ok=True)
-        self.cluster.spawn("sim", ["sim", *common, "--save-dir", str(sim_dir)])
+        self.cluster.spawn(
+            "sim",
+            ["sim", *common, "--save-dir", str(sim_dir), *self.credentials_args("sim")],
+        )
         for i in range(self.task.n_agents):
             self.cluster.spawn(
                 f"node_{i}",
-                ["node", "--agent", str(i), *common, "--save-dir", str(nodes)],
+                [
+                    "node",
+                    "--agent",
+                    str(i),
+                    *common,
+                    "--save-dir",
+                    str(nodes),
+                    *self.credentials_args(f"node_{i}"),
+                ],
                 nice=self.cfg.node_niceness,
             )
 

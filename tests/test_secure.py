@@ -1,0 +1,131 @@
+"""Enforced limits at the router (deploy/security.py): with the generated access control
+and per-process credentials, a node that subscribes to a non-neighbour's state receives
+nothing, a put spoofing another agent's action is dropped, a client without (or with
+wrong) credentials cannot connect, and a secure run trains exactly like a plain one."""
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+
+from bus.keys import KeySpace
+from bus.session import make_config
+from coordinator.rundir import RunDir
+from coordinator.runners import start_run
+from deploy import security
+from simulator.graph import make_graph
+from simulator.tasks import make_task
+from tests.cluster_util import ROOT, free_endpoint
+from tests.test_cluster import cfg, deterministic
+
+KEYS = KeySpace("secured")
+
+
+@pytest.fixture(params=["usrpwd", "mtls"])
+def router(request, tmp_path):
+    """A router with the access control of manyagent_ant_6x1 at kappa 1; yields a function
+    that opens a client session as a given process (or with a given fragment)."""
+    task = make_task("manyagent_ant_6x1")
+    hoods = make_graph(task, "body").neighbourhoods(1)
+    names = security.process_names(task.n_agents)
+    endpoint = free_endpoint()
+    if request.param == "usrpwd":
+        subjects = security.write_usrpwd(tmp_path, names, KEYS.run)
+        fragment = security.usrpwd_router(tmp_path)
+    else:
+        subjects = security.write_certificates(tmp_path, names, ["127.0.0.1"])
+        fragment = security.mtls_router(tmp_path)
+        endpoint = security.tls_endpoint(endpoint)
+    fragment["access_control"] = security.access_control(KEYS, hoods, subjects)
+    sessions = [zenoh.open(make_config("router", endpoint, extra=fragment))]
+
+    def client(name: str | None = None, extra: dict | None = None):
+        if name is not None:
+            extra = security.load_fragment(tmp_path / f"{name}.json")
+        conf = make_config("client", endpoint, extra=extra)
+        conf.insert_json5("connect/timeout_ms", "3000")
+        sessions.append(zenoh.open(conf))
+        return sessions[-1]
+
+    client.mode, client.dir = request.param, tmp_path
+    yield client
+    for s in reversed(sessions):
+        s.close()
+
+
+def received(session, keys: list[str]) -> list[str]:
+    got: list[str] = []
+    for key in keys:
+        session.declare_subscriber(key, lambda s: got.append(str(s.key_expr)))
+    return got
+
+
+def settle():
+    time.sleep(0.7)  # declarations reach the router
+
+
+def test_a_node_receives_only_its_neighbours_states(router):
+    sim, node0, snoop = router("sim"), router("node_0"), router("node_0")
+    got = received(node0, [KEYS.state(1), KEYS.state(5)])
+    snooped = received(snoop, [f"{KEYS.prefix}/**"])  # node 0's login, listening to all
+    settle()
+    for j in (1, 5):
+        sim.put(KEYS.state(j), b"s")
+    settle()
+    assert got == [KEYS.state(1)]  # state/5 is not in N_0
+    assert snooped == []  # a wildcard subscription is denied
+
+
+def test_a_spoofed_action_is_dropped_at_the_router(router):
+    sim, node1 = router("sim"), router("node_1")
+    got = received(sim, [KEYS.action(0), KEYS.action(1)])
+    settle()
+    node1.put(KEYS.action(0), b"spoof")  # node 1 posing as agent 0
+    node1.put(KEYS.action(1), b"own")
+    node1.put(KEYS.state(1), b"only the simulator puts states")
+    settle()
+    assert got == [KEYS.action(1)]
+
+
+def test_a_client_without_valid_credentials_cannot_connect(router):
+    with pytest.raises(zenoh.ZError):
+        router(extra={})
+    fragment = security.load_fragment(router.dir / "node_0.json")
+    if router.mode == "usrpwd":
+        fragment["transport/auth/usrpwd"]["password"] = "guessed"
+    else:  # a certificate this run's authority never signed
+        other = router.dir / "other"
+        security.write_certificates(other, ["node_0"], ["127.0.0.1"])
+        fragment = security.load_fragment(other / "node_0.json")
+    with pytest.raises(zenoh.ZError):
+        router(extra=fragment)
+
+
+def test_secure_runs_train_exactly_like_a_plain_run(tmp_path):
+    over = {"steps": 1600}
+    run = tmp_path / "usrpwd"
+    base = cfg("zenoh", **over)
+    cmd = [sys.executable, "-m", "coordinator.cli", "train", "--secure", "--run-dir", str(run)]
+    sets = {
+        "task": '"halfcheetah_2x3"',
+        "num_envs": 4,
+        "rollout_length": 200,
+        "episode_length": 200,
+        "learner.minibatches": 4,
+        "env_groups": 2,
+    }
+    for k, v in sets.items():
+        cmd += ["--set", f"{k}={v}"]
+    cmd += ["--steps", "1600", "--endpoint", base.endpoint, "--no-progress"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    router_cfg = json.loads((run / "secure" / "router.json").read_text())
+    assert router_cfg["access_control"]["default_permission"] == "deny"
+    start_run(cfg("zenoh", secure="mtls", **over), tmp_path / "mtls").run(progress=False)
+    start_run(cfg("inproc", **over), tmp_path / "plain").run(progress=False)
+    plain = deterministic(RunDir(tmp_path / "plain").read_metrics())
+    for secured in ("usrpwd", "mtls"):
+        assert deterministic(RunDir(tmp_path / secured).read_metrics()) == plain, secured
