@@ -50,16 +50,17 @@ class LocalCluster:
     def __init__(self, log_dir: Path):
         self.log_dir = log_dir
         self.children: dict[str, subprocess.Popen] = {}
-        self._specs: dict[str, tuple[list[str], int]] = {}
+        self._specs: dict[str, tuple[list[str], int, list[str]]] = {}
 
-    def spawn(self, name: str, args: list[str], nice: int = 0) -> None:
+    def spawn(self, name: str, args: list[str], nice: int = 0, wrap: list[str] = ()) -> None:
         """Start ``safehop ARGS`` as child ``name``; ``nice`` > 0 lowers its priority (it
-        sets that niceness itself, first thing)."""
-        self._specs[name] = (args, nice)
+        sets that niceness itself, first thing); ``wrap`` is a command that execs it, e.g.
+        ``ip netns exec NS`` (the child keeps its PID, so it still dies with us)."""
+        self._specs[name] = (args, nice, list(wrap))
         log = (self.log_dir / f"{name}.log").open("ab")
         env = {**os.environ, PARENT_ENV: str(os.getpid()), NICE_ENV: str(nice)}
         self.children[name] = subprocess.Popen(
-            [sys.executable, "-m", "coordinator.cli", *args],
+            [*wrap, sys.executable, "-m", "coordinator.cli", *args],
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

@@ -78,6 +78,9 @@ class RunConfig:
     # enforced limits at the router: "off", "usrpwd" (access control by user name, a fresh
     # password per process) or "mtls" (access control by certificate common name, over TLS)
     secure: str = "off"
+    # local cluster: run the simulator and node i in the network namespaces <netns>sim and
+    # <netns>n<i> (made by `safehop netns up`); "" runs them where the coordinator runs
+    netns: str = ""
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     # ---------------------------------------------------------------- derived
@@ -144,6 +147,8 @@ class RunConfig:
             )
         if self.secure not in ("off", "usrpwd", "mtls"):
             raise ConfigError(f"secure must be off, usrpwd or mtls, not {self.secure!r}")
+        if self.netns and not (self.netns.isalnum() and len(self.netns) <= 8):
+            raise ConfigError(f"netns prefix {self.netns!r}: use up to 8 letters or digits")
         if self.max_restarts < 0:
             raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
         if not 0 <= self.node_niceness <= 19:

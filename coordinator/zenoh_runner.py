@@ -19,7 +19,7 @@ from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
 from coordinator.trainer import BaseRunner, episode_stats, train_stats
-from deploy import security
+from deploy import netns, security
 
 TRAFFIC_FILE = "traffic.csv"
 SUBSCRIPTIONS_FILE = "subscriptions.json"
@@ -116,6 +116,9 @@ class ZenohRunner(BaseRunner):
         (self.secure_dir / "router.json").write_text(json.dumps(fragment, indent=2))
         return fragment
 
+    def _wrap(self, child: str) -> list[str]:
+        return netns.exec_prefix(self.cfg.netns, child) if self.cfg.netns else []
+
     def credentials_args(self, name: str) -> list[str]:
         if self.cfg.secure == "off":
             return []
@@ -145,6 +148,7 @@ class ZenohRunner(BaseRunner):
         self.cluster.spawn(
             "sim",
             ["sim", *common, "--save-dir", str(sim_dir), *self.credentials_args("sim")],
+            wrap=self._wrap("sim"),
         )
         for i in range(self.task.n_agents):
             self.cluster.spawn(
@@ -159,6 +163,7 @@ class ZenohRunner(BaseRunner):
                     *self.credentials_args(f"node_{i}"),
                 ],
                 nice=self.cfg.node_niceness,
+                wrap=self._wrap(f"node_{i}"),
             )
 
     def wait_for_processes(self) -> None:
