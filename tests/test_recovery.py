@@ -4,17 +4,30 @@ finishes with the same metrics and final parameters as an uninterrupted run."""
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import torch
 
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
+from tests.cluster_util import ROOT, free_endpoint
 from tests.test_cluster import cfg, deterministic
 
 OVER = {"rollout_length": 200, "steps": 3200}  # 4 iterations of 4 copies x 200 steps
+# tests.test_cluster.cfg as command-line settings
+SETTINGS = {
+    "task": '"halfcheetah_2x3"',
+    "num_envs": 4,
+    "episode_length": 200,
+    "learner.minibatches": 4,
+    "startup_timeout_s": 90,
+    "env_groups": 2,
+}
 
 
 @pytest.fixture(scope="module")
@@ -24,11 +37,11 @@ def uninterrupted(tmp_path_factory):
     return RunDir(path)
 
 
-def assert_same_run(path, reference: RunDir):
+def assert_same_run(path, reference: RunDir, nodes: Path | None = None):
     assert deterministic(RunDir(path).read_metrics()) == deterministic(reference.read_metrics())
     learners = reference.load_checkpoint()["runner"]["learners"]
     for agent, ref in enumerate(learners):
-        got = torch.load(path / "nodes" / f"agent_{agent}.pt", weights_only=False)
+        got = torch.load((nodes or path / "nodes") / f"agent_{agent}.pt", weights_only=False)
         for part in ("actor", "critic", "cost_critic", "actor_opt", "critic_opt", "lagrange"):
             assert_equal(got[part], ref[part], (agent, part))
 
@@ -88,3 +101,52 @@ def test_a_restarted_coordinator_resumes_the_cluster_from_the_run_directory(
     assert again.iteration == 2
     again.run(progress=False)
     assert_same_run(tmp_path / "resumed", uninterrupted)
+
+
+def test_a_node_started_again_by_hand_rejoins_and_the_run_resumes(tmp_path, uninterrupted):
+    """`safehop coordinator`, `safehop sim` and `safehop node` in separate shells; node 1
+    is killed and its operator starts it again with the same command."""
+    run, endpoint = tmp_path / "byhand", free_endpoint()
+    sets = {**SETTINGS, **OVER}
+    coord = spawn(
+        ["coordinator", "--run-dir", str(run), "--endpoint", endpoint, "--no-progress"]
+        + [x for k, v in sets.items() for x in ("--set", f"{k}={v}")],
+        tmp_path / "coordinator.log",
+    )
+    common = ["--connect", endpoint, "--run", run.name]
+    sim_cmd = ["sim", *common, "--save-dir", str(tmp_path / "sim")]
+    node_cmd = [
+        ["node", "--agent", str(i), *common, "--save-dir", str(tmp_path / "nodes")]
+        for i in range(2)
+    ]
+    (tmp_path / "sim").mkdir()
+    (tmp_path / "nodes").mkdir()
+    procs = [spawn(sim_cmd, tmp_path / "sim.log")]
+    procs += [spawn(c, tmp_path / f"node_{i}.log") for i, c in enumerate(node_cmd)]
+    try:
+        deadline = time.monotonic() + 180
+        while not (run / "metrics.csv").is_file() or len(RunDir(run).read_metrics()) < 1:
+            assert time.monotonic() < deadline and coord.poll() is None
+            time.sleep(0.05)
+        time.sleep(0.4)
+        procs[2].kill()  # node 1, mid-rollout
+        procs[2].wait()
+        procs.append(spawn(node_cmd[1], tmp_path / "node_1.again.log"))
+        assert coord.wait(timeout=240) == 0, (tmp_path / "coordinator.log").read_text()[-2000:]
+        again = (tmp_path / "node_1.again.log").read_text()
+        assert "resuming after iteration 1" in again and "finished" in again
+        assert_same_run(run, uninterrupted, tmp_path / "nodes")
+    finally:
+        for p in [coord, *procs]:
+            p.kill()
+            p.wait()
+
+
+def spawn(args: list[str], log: Path) -> subprocess.Popen:
+    with log.open("w") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "coordinator.cli", *args],
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
