@@ -171,6 +171,61 @@ def _cmd_process(args: argparse.Namespace) -> int:
     return run_process(args)
 
 
+def _cmd_deploy(args: argparse.Namespace) -> int:
+    """Security material for a cluster assembled by hand or across hosts."""
+    from pathlib import Path
+
+    from bus.keys import KeySpace
+    from deploy import security
+
+    task = make_task(args.task)
+    names = security.process_names(task.n_agents)
+    out = Path(args.out)
+    if args.what == "certs":
+        hosts = [h for h in args.hosts.split(",") if h]
+        subjects = security.write_certificates(out, names, hosts, days=args.days)
+        router = security.mtls_router(out)
+    else:
+        subjects = security.write_usrpwd(out, names, args.run)
+        router = security.usrpwd_router(out)
+    hoods = make_graph(task, args.graph).neighbourhoods(args.kappa)
+    router["access_control"] = security.access_control(KeySpace(args.run), hoods, subjects)
+    (out / "router.json").write_text(json.dumps(router, indent=2))
+    print(
+        f"wrote {out}/router.json (the router's credentials check and access control for "
+        f"run {args.run}, kappa {args.kappa}) and one NAME.json per process "
+        f"({', '.join(names)}): pass it as --credentials"
+    )
+    return 0
+
+
+def _cmd_netns(args: argparse.Namespace) -> int:
+    from deploy import netns
+
+    names = netns.members(make_task(args.task).n_agents)
+    if args.action == "down":
+        netns.down(args.prefix, names)
+        print(f"removed the namespaces {args.prefix}r, {args.prefix}sim, {args.prefix}n0, ...")
+        return 0
+    reason = netns.unavailable()
+    if reason:
+        raise ConfigError(reason)
+    impairment = netns.Impairment(
+        args.delay_ms, args.loss_pct, args.rate_mbit, use_netem=netns.netem_missing() is None
+    )
+    try:
+        ip = netns.up(args.prefix, names, impairment)
+    except netns.NetnsError as err:
+        netns.down(args.prefix, names)
+        raise ConfigError(str(err)) from None
+    print(
+        f"router namespace {args.prefix}r at {ip}; links: "
+        f"{'; '.join(impairment.applied) or 'unimpaired'}\nrun: ip netns exec {args.prefix}r "
+        f"safehop train --endpoint tcp/{ip}:7447 --set netns='\"{args.prefix}\"' --task {args.task}"
+    )
+    return 0
+
+
 def _cmd_traffic(args: argparse.Namespace) -> int:
     from coordinator.traffic import format_report, plot_bytes_vs_kappa, traffic_report
 
@@ -251,6 +306,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     _secure_argument(p)
     p.set_defaults(func=_cmd_coordinator)
+    p = sub.add_parser(
+        "deploy", help="credentials and access control for a cluster assembled by hand"
+    )
+    p.add_argument("what", choices=("certs", "usrpwd"), help="mTLS certificates or passwords")
+    p.add_argument("out", help="directory to write them to")
+    p.add_argument("--task", required=True)
+    p.add_argument("--kappa", type=int, default=1)
+    p.add_argument("--graph", choices=GRAPH_KINDS, default="body")
+    p.add_argument("--run", required=True, help="the run id the access control is for")
+    p.add_argument("--hosts", default="localhost,127.0.0.1", help="the router's names, a,b")
+    p.add_argument("--days", type=int, default=30, help="certificate validity")
+    p.set_defaults(func=_cmd_deploy)
+    p = sub.add_parser("netns", help="network namespaces with impaired links (root)")
+    p.add_argument("action", choices=("up", "down"))
+    p.add_argument("--task", required=True)
+    p.add_argument("--prefix", default="sh")
+    p.add_argument("--delay-ms", type=float, default=0.0)
+    p.add_argument("--loss-pct", type=float, default=0.0)
+    p.add_argument("--rate-mbit", type=float)
+    p.set_defaults(func=_cmd_netns)
     p = sub.add_parser("traffic", help="measured traffic per agent against the model")
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     p.add_argument("--json", action="store_true")

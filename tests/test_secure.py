@@ -129,3 +129,35 @@ def test_secure_runs_train_exactly_like_a_plain_run(tmp_path):
     plain = deterministic(RunDir(tmp_path / "plain").read_metrics())
     for secured in ("usrpwd", "mtls"):
         assert deterministic(RunDir(tmp_path / secured).read_metrics()) == plain, secured
+
+
+def test_safehop_deploy_writes_credentials_and_the_kappa_hop_access_control(tmp_path):
+    from coordinator.cli import main
+
+    assert (
+        main(
+            [
+                "deploy",
+                "certs",
+                str(tmp_path),
+                "--task",
+                "manyagent_ant_6x1",
+                "--kappa",
+                "2",
+                "--run",
+                "demo",
+            ]
+        )
+        == 0
+    )
+    router_cfg = json.loads((tmp_path / "router.json").read_text())
+    rules = {r["id"]: r for r in router_cfg["access_control"]["rules"]}
+    keys = KeySpace("demo")
+    # node 0 of a 6-segment line may subscribe to exactly the states within 2 hops
+    states = [k for k in rules["node_0-subscribe"]["key_exprs"] if "/state/" in k]
+    assert states == [keys.state(j) for j in (0, 1, 2)]
+    assert rules["sim-publish"]["key_exprs"][:6] == [keys.state(j) for j in range(6)]
+    assert keys.action(0) not in rules["node_1-publish"]["key_exprs"]
+    subjects = {s["id"]: s for s in router_cfg["access_control"]["subjects"]}
+    assert subjects["node_3-subject"]["cert_common_names"] == ["node_3"]
+    assert (tmp_path / "node_3.key").stat().st_mode & 0o077 == 0  # private keys stay private
