@@ -217,13 +217,19 @@ class ZenohRunner(BaseRunner):
             try:
                 return super().iterate()
             except ProcessLost as lost:
+                pending: ProcessLost | None = lost
+            while pending is not None:  # a loss during a recovery starts it over
                 if not self.can_recover:
                     raise ProcessLost(
-                        f"{lost} after {self.restarts} restart(s) (max_restarts "
+                        f"{pending} after {self.restarts} restart(s) (max_restarts "
                         f"{self.cfg.max_restarts})"
                     ) from None
                 self.order_rng.bit_generator.state = order_rng
-                self._recover(lost)
+                try:
+                    self._recover(pending)
+                    pending = None
+                except ProcessLost as again:
+                    pending = again
 
     def _recover(self, lost: ProcessLost) -> None:
         self.restarts += 1
