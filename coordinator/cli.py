@@ -171,6 +171,30 @@ def _cmd_process(args: argparse.Namespace) -> int:
     return run_process(args)
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from coordinator.evaluate import evaluate, format_result
+
+    result = evaluate(
+        args.run_dir,
+        args.episodes,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        stochastic=args.stochastic,
+        video=args.video,
+        video_steps=args.video_steps,
+    )
+    print(json.dumps(result, indent=2) if args.json else format_result(result))
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from coordinator.plots import plot_runs
+
+    for path in plot_runs(args.run_dirs, args.out):
+        print(f"plot: {path}")
+    return 0
+
+
 def _cmd_deploy(args: argparse.Namespace) -> int:
     """Security material for a cluster assembled by hand or across hosts."""
     from pathlib import Path
@@ -306,6 +330,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     _secure_argument(p)
     p.set_defaults(func=_cmd_coordinator)
+    p = sub.add_parser("eval", help="the trained decentralised policies on fresh episodes")
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--num-envs", type=int, default=8, help="copies stepped together")
+    p.add_argument("--stochastic", action="store_true", help="sample instead of the mean")
+    p.add_argument("--video", metavar="OUT.mp4", help="render copy 0 offscreen (MUJOCO_GL)")
+    p.add_argument("--video-steps", type=int, default=500)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_eval)
+    p = sub.add_parser("plot", help="overlay runs' reward and cost curves, bytes against kappa")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    p.add_argument("--out", default=".", help="directory for the PNGs")
+    p.set_defaults(func=_cmd_plot)
     p = sub.add_parser(
         "deploy", help="credentials and access control for a cluster assembled by hand"
     )

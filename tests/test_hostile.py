@@ -46,6 +46,7 @@ class Fuzzer:
         out[k.token(COORDINATOR)] = [COORDINATOR]
         out[k.report(SIMULATOR)] = [COORDINATOR]
         out[k.ctl("stop")] = [SIMULATOR] + [f"node_{i}" for i in range(n)]
+        out[k.ctl("rewind")] = [SIMULATOR] + [f"node_{i}" for i in range(n)]
         out[k.ctl("start")] = [SIMULATOR]
         return out
 
@@ -100,7 +101,7 @@ class Fuzzer:
         return out
 
     def flood(self, total: int) -> None:
-        controls = [self.keys.ctl("stop"), self.keys.ctl("start")]
+        controls = [self.keys.ctl(c) for c in ("stop", "start", "rewind")]
         self.frozen = True
         captured = {k: list(v) for k, v in self.captured.items()}
         while self.sent < total:

@@ -1,0 +1,186 @@
+"""`safehop eval`: the trained decentralised policies on fresh episodes. Each agent's actor
+reads only its κ-hop input (s_j for j in N_i^κ), as in training; the mean action is taken
+unless ``stochastic``. Reports mean episode reward and cost with 95% bootstrap intervals,
+and can render one copy offscreen to an MP4."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coordinator.config import ConfigError, RunConfig, load_config
+from coordinator.rundir import CHECKPOINT_FILE, CONFIG_FILE
+from node.learner import GaussianActor
+from simulator.env import VecEnv
+from simulator.graph import make_graph
+from simulator.tasks import make_task
+
+GL_HELP = (
+    "offscreen rendering needs a GL backend: MUJOCO_GL=egl (libegl1 with Mesa, works "
+    "without a GPU) or MUJOCO_GL=osmesa (apt install libosmesa6)"
+)
+BOOTSTRAP_SAMPLES = 10_000
+# metres from the tracked torso (the floor and walls make the model's extent useless)
+CAMERA_DISTANCE = 6.0
+
+
+@dataclass
+class Policies:
+    cfg: RunConfig
+    hoods: list[tuple[int, ...]]
+    actors: list[GaussianActor]
+
+
+def load_policies(run_dir: str | Path) -> Policies:
+    """Every agent's actor from a run directory: ``nodes/agent_i.pt`` of a Zenoh run, the
+    checkpoint of an in-process one."""
+    run_dir = Path(run_dir)
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise ConfigError(f"{run_dir} is not a run directory (no {CONFIG_FILE})")
+    cfg = load_config(run_dir / CONFIG_FILE)
+    task = make_task(cfg.task)
+    graph = make_graph(task, cfg.graph)
+    hoods = graph.neighbourhoods(cfg.resolved_kappa(graph.diameter))
+    states = _learner_states(run_dir, cfg, task.n_agents)
+    env = VecEnv(task, num_envs=1)
+    actors = []
+    for i, hood in enumerate(hoods):
+        actor = GaussianActor(
+            sum(env.state_dims[j] for j in hood), env.action_dims[i], cfg.learner_config()
+        )
+        actor.load_state_dict(states[i]["actor"])
+        actors.append(actor.eval())
+    return Policies(cfg, hoods, actors)
+
+
+def _learner_states(run_dir: Path, cfg: RunConfig, n: int) -> list[dict]:
+    if cfg.transport == "inproc":
+        path = run_dir / CHECKPOINT_FILE
+        if not path.is_file():
+            raise ConfigError(f"{run_dir} has no {CHECKPOINT_FILE}: did its first iteration end?")
+        return torch.load(path, weights_only=False)["runner"]["learners"]
+    paths = [run_dir / "nodes" / f"agent_{i}.pt" for i in range(n)]
+    missing = [str(p) for p in paths if not p.is_file()]
+    if missing:
+        raise ConfigError(f"{run_dir}: no saved learner state {', '.join(missing)}")
+    return [torch.load(p, weights_only=False) for p in paths]
+
+
+def evaluate(
+    run_dir: str | Path,
+    episodes: int,
+    seed: int = 12345,
+    num_envs: int = 8,
+    stochastic: bool = False,
+    video: str | Path | None = None,
+    video_steps: int = 500,
+    size: tuple[int, int] = (360, 480),
+) -> dict:
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+    pol = load_policies(run_dir)
+    cfg = pol.cfg
+    env = VecEnv(cfg.task, min(num_envs, episodes), cfg.cost_mode, cfg.episode_length)
+    states = env.reset(seed)
+    generator = torch.Generator().manual_seed(seed)
+    recorder = _Recorder(env, video, size) if video else None
+    returns: list[float] = []
+    costs: list[np.ndarray] = []
+    steps = 0
+    while len(returns) < episodes:
+        actions = _act(pol, states, stochastic, generator)
+        result = env.step(actions)
+        steps += 1
+        if recorder is not None and steps <= video_steps:
+            recorder.frame()
+        done = result.done
+        returns += result.episode_return[done].tolist()
+        costs += list(result.episode_costs[:, done].T)
+        states = result.states
+    if recorder is not None:
+        recorder.close()
+    reward = np.array(returns[:episodes])
+    cost = np.array(costs[:episodes])  # [episodes, agents]
+    rng = np.random.default_rng(seed)
+    return {
+        "run_dir": str(run_dir),
+        "task": cfg.task,
+        "preset": cfg.preset,
+        "episodes": episodes,
+        "policy": "stochastic" if stochastic else "mean action",
+        "reward": _summary(reward, rng),
+        "cost": _summary(cost.mean(axis=1), rng),
+        "cost_per_agent": [float(c) for c in cost.mean(axis=0)],
+        "video": str(video) if video else None,
+    }
+
+
+@torch.inference_mode()
+def _act(pol: Policies, states: list[np.ndarray], stochastic: bool, gen) -> list[np.ndarray]:
+    actions = []
+    for actor, hood in zip(pol.actors, pol.hoods):
+        x = torch.from_numpy(np.concatenate([states[j] for j in hood], axis=1))
+        mean = actor.mean(x)
+        if stochastic:
+            mean = mean + torch.exp(actor.log_std()) * torch.randn(mean.shape, generator=gen)
+        actions.append(mean.numpy())
+    return actions
+
+
+def _summary(values: np.ndarray, rng: np.random.Generator) -> dict:
+    """Mean and 95% percentile-bootstrap interval."""
+    mean = float(values.mean())
+    if len(values) < 2:
+        return {"mean": mean, "ci95": [mean, mean]}
+    idx = rng.integers(0, len(values), size=(BOOTSTRAP_SAMPLES, len(values)))
+    lo, hi = np.percentile(values[idx].mean(axis=1), [2.5, 97.5])
+    return {"mean": mean, "ci95": [float(lo), float(hi)]}
+
+
+class _Recorder:
+    """Renders copy 0 with a camera that follows its first torso, into an MP4."""
+
+    def __init__(self, env: VecEnv, path: str | Path, size: tuple[int, int]):
+        import imageio
+        import mujoco
+
+        self.env, self.mujoco = env, mujoco
+        try:
+            self.renderer = mujoco.Renderer(env.model, *size)
+        except Exception as err:  # no usable GL context: say how to get one
+            raise RuntimeError(f"cannot render ({err}); {GL_HELP}") from None
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+        self.camera.trackbodyid = 1
+        self.camera.distance = CAMERA_DISTANCE
+        self.camera.elevation = -20.0
+        fps = max(1, round(1.0 / env.dt))
+        self.writer = imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=8)
+        self.frames = 0
+
+    def frame(self) -> None:
+        self.renderer.update_scene(self.env.datas[0], camera=self.camera)
+        self.writer.append_data(self.renderer.render())
+        self.frames += 1
+
+    def close(self) -> None:
+        self.writer.close()
+        self.renderer.close()
+
+
+def format_result(r: dict) -> str:
+    def line(name: str, s: dict) -> str:
+        lo, hi = s["ci95"]
+        return f"  episode {name}: {s['mean']:.2f}  (95% CI {lo:.2f} .. {hi:.2f})"
+
+    out = [
+        f"{r['run_dir']}: {r['task']}, {r['preset']}, {r['episodes']} episodes, {r['policy']}",
+        line("reward", r["reward"]),
+        line("cost", r["cost"]),
+    ]
+    if r["video"]:
+        out.append(f"  video: {r['video']}")
+    return "\n".join(out)
