@@ -27,12 +27,20 @@ PULL_PAUSE_S = (2e-5, 1e-3)  # polling back-off of ``take``: first and longest p
 
 
 def make_config(
-    mode: str, endpoint: str, admin: bool = False, extra: dict | None = None
+    mode: str,
+    endpoint: str | None,
+    admin: bool = False,
+    extra: dict | None = None,
+    file: str | None = None,
 ) -> zenoh.Config:
     """``extra``: further settings as {json5 path: value}, e.g. the access control and
-    credentials that deploy/security.py writes."""
+    credentials that deploy/security.py writes. ``file``: a whole Zenoh config file (e.g.
+    from ``safehop deploy generate``) to start from; its mode must be ``mode``, and its
+    endpoints are kept unless ``endpoint`` is given."""
     if mode not in ("router", "client"):
         raise ValueError(f"zenoh mode must be router or client, not {mode!r}")
+    if file is not None:
+        return _from_file(file, mode, endpoint, admin, extra)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -53,6 +61,38 @@ def make_config(
     return conf
 
 
+def _from_file(file: str, mode: str, endpoint: str | None, admin: bool, extra) -> zenoh.Config:
+    try:
+        conf = zenoh.Config.from_file(file)
+    except (zenoh.ZError, OSError) as err:
+        raise ValueError(f"zenoh config file {file}: {err}") from None
+    got = json.loads(conf.get_json("mode"))
+    if got != mode:
+        raise ValueError(f"zenoh config file {file} is for a {got}, this process is a {mode}")
+    if endpoint is not None:
+        where = "listen/endpoints" if mode == "router" else "connect/endpoints"
+        conf.insert_json5(where, json.dumps([endpoint]))
+    if admin:
+        conf.insert_json5(
+            "adminspace", '{"enabled": true, "permissions": {"read": true, "write": false}}'
+        )
+    for path, value in (extra or {}).items():
+        conf.insert_json5(path, json.dumps(value))
+    return conf
+
+
+def endpoint_of(file: str, mode: str) -> str:
+    """The first listen (router) or connect (client) endpoint in a Zenoh config file."""
+    conf = make_config(mode, None, file=file)
+    where = "listen/endpoints" if mode == "router" else "connect/endpoints"
+    endpoints = json.loads(conf.get_json(where))
+    if isinstance(endpoints, dict):  # per-mode form: {"router": [...], ...}
+        endpoints = endpoints.get(mode, [])
+    if not endpoints:
+        raise ValueError(f"zenoh config file {file} names no {where}")
+    return endpoints[0]
+
+
 class Bus:
     """One process's view of the bus. Received samples land in ``inbox`` as raw bytes and
     are decoded by the consumer (``recv``), so a Zenoh callback never does real work.
@@ -67,10 +107,14 @@ class Bus:
         admin: bool = False,
         sender: str = "?",
         extra: dict | None = None,
+        config_file: str | None = None,
     ):
+        """``config_file``: a Zenoh config file to use instead of building one (then
+        ``endpoint`` only labels the session in errors)."""
         self.keys, self.mode, self.endpoint, self.sender = keys, mode, endpoint, sender
+        at = None if config_file else endpoint
         try:
-            self.session = zenoh.open(make_config(mode, endpoint, admin, extra))
+            self.session = zenoh.open(make_config(mode, at, admin, extra, config_file))
         except zenoh.ZError as err:
             raise ConnectionError(
                 f"cannot open a zenoh {mode} session on {endpoint}: {err}"

@@ -149,7 +149,12 @@ def _cmd_coordinator(args: argparse.Namespace) -> int:
         **_parse_set(args.set),
     }
     cfg = load_config(args.config, overrides)
-    runner = ZenohRunner(cfg, RunDir.create(args.run_dir, cfg))
+    if args.zenoh_config and cfg.secure != "off":
+        raise ConfigError(
+            "--secure makes its own credentials; a --zenoh-config file brings its own: "
+            "give one of the two"
+        )
+    runner = ZenohRunner(cfg, RunDir.create(args.run_dir, cfg), zenoh_config=args.zenoh_config)
     print(
         f"coordinator for run {runner.keys.run} listening on {runner.endpoint}; start "
         f"`safehop sim` and {runner.task.n_agents} x `safehop node` with --connect "
@@ -202,11 +207,15 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     from bus.keys import KeySpace
     from deploy import security
 
+    if args.what == "generate":
+        return _deploy_generate(args)
+    if not (args.task and args.run):
+        raise ConfigError(f"safehop deploy {args.what} needs --task and --run")
     task = make_task(args.task)
     names = security.process_names(task.n_agents)
     out = Path(args.out)
     if args.what == "certs":
-        hosts = [h for h in args.hosts.split(",") if h]
+        hosts = [h for h in args.router_hosts.split(",") if h]
         subjects = security.write_certificates(out, names, hosts, days=args.days)
         router = security.mtls_router(out)
     else:
@@ -220,6 +229,22 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
         f"run {args.run}, kappa {args.kappa}) and one NAME.json per process "
         f"({', '.join(names)}): pass it as --credentials"
     )
+    return 0
+
+
+def _deploy_generate(args: argparse.Namespace) -> int:
+    from deploy.generate import GUIDE, DeployError, generate, read_hosts
+
+    if not args.hosts:
+        raise ConfigError("safehop deploy generate needs --hosts FILE (see docs/deploy.md)")
+    try:
+        place = read_hosts(args.hosts)
+        task = make_task(place.task)
+        hoods = make_graph(task, place.graph).neighbourhoods(place.kappa)
+        files = generate(place, args.out, hoods)
+    except DeployError as err:
+        raise ConfigError(str(err)) from None
+    print(f"wrote {len(files)} files under {args.out} (see {args.out}/PLACEMENT.txt, {GUIDE})")
     return 0
 
 
@@ -328,6 +353,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--endpoint", help="listen on tcp/HOST:PORT (default tcp/127.0.0.1:7447)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="the router's whole Zenoh config (from `safehop deploy generate`: listen "
+        "endpoint, TLS, access control)",
+    )
     _secure_argument(p)
     p.set_defaults(func=_cmd_coordinator)
     p = sub.add_parser("eval", help="the trained decentralised policies on fresh episodes")
@@ -345,15 +376,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=".", help="directory for the PNGs")
     p.set_defaults(func=_cmd_plot)
     p = sub.add_parser(
-        "deploy", help="credentials and access control for a cluster assembled by hand"
+        "deploy", help="configs, units and credentials for a cluster on several hosts"
     )
-    p.add_argument("what", choices=("certs", "usrpwd"), help="mTLS certificates or passwords")
+    p.add_argument(
+        "what",
+        choices=("generate", "certs", "usrpwd"),
+        help="generate: everything for a placement on hosts (--hosts FILE); certs / usrpwd: "
+        "mTLS certificates or passwords and the access control only",
+    )
     p.add_argument("out", help="directory to write them to")
-    p.add_argument("--task", required=True)
+    p.add_argument("--hosts", metavar="FILE", help="generate: the placement (TOML)")
+    p.add_argument("--task")
     p.add_argument("--kappa", type=int, default=1)
     p.add_argument("--graph", choices=GRAPH_KINDS, default="body")
-    p.add_argument("--run", required=True, help="the run id the access control is for")
-    p.add_argument("--hosts", default="localhost,127.0.0.1", help="the router's names, a,b")
+    p.add_argument("--run", help="the run id the access control is for")
+    p.add_argument(
+        "--router-hosts",
+        default="localhost,127.0.0.1",
+        help="certs: the router's names and addresses, a,b",
+    )
     p.add_argument("--days", type=int, default=30, help="certificate validity")
     p.set_defaults(func=_cmd_deploy)
     p = sub.add_parser("netns", help="network namespaces with impaired links (root)")
@@ -371,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_traffic)
     for name, helptext in (("sim", "the simulator process"), ("node", "one learner process")):
         p = sub.add_parser(name, help=helptext)
-        p.add_argument("--connect", required=True, help="the coordinator, tcp/HOST:PORT")
+        p.add_argument("--connect", help="the coordinator, tcp/HOST:PORT")
         p.add_argument("--run", required=True, help="the run id (the run directory's name)")
         if name == "node":
             p.add_argument("--agent", type=int, required=True)
@@ -384,6 +425,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--credentials",
             metavar="FILE",
             help="this process's credentials for a secure run (RUN_DIR/secure/NAME.json)",
+        )
+        p.add_argument(
+            "--zenoh-config",
+            metavar="FILE",
+            help="a whole Zenoh client config (from `safehop deploy generate`); its "
+            "connect endpoint is used unless --connect is given",
         )
         p.set_defaults(func=_cmd_process, role=name)
     return parser

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from bus.control import START, Position
 from bus.keys import KeySpace, sender
-from bus.session import Bus
+from bus.session import Bus, endpoint_of
 from coordinator.cluster import die_with_parent
 from coordinator.config import config_from_toml
 from deploy.security import load_fragment
@@ -35,7 +35,13 @@ def run_process(args: argparse.Namespace) -> int:
     try:
         who = sender("sim") if args.role == "sim" else sender("node", args.agent)
         extra = load_fragment(args.credentials) if args.credentials else None
-        with Bus(keys, "client", args.connect, sender=who, extra=extra) as bus:
+        if args.zenoh_config:
+            args.connect = args.connect or endpoint_of(args.zenoh_config, "client")
+        elif not args.connect:
+            raise ValueError("give --connect tcp/HOST:PORT (or a --zenoh-config file)")
+        with Bus(
+            keys, "client", args.connect, sender=who, extra=extra, config_file=args.zenoh_config
+        ) as bus:
             cfg = config_from_toml(
                 bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
                 where=f"config of run {args.run}",

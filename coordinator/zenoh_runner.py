@@ -13,7 +13,7 @@ import time
 from bus.control import START, Position
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, run_id_from
 from bus.schema import token_check
-from bus.session import Bus
+from bus.session import Bus, endpoint_of
 from bus.traffic import cpu_seconds, peak_rss_mb
 from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
@@ -58,13 +58,27 @@ def _report_check(fields: tuple[str, ...]):
 
 
 class ZenohRunner(BaseRunner):
-    def __init__(self, cfg: RunConfig, run_dir: RunDir, run_id: str | None = None):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        run_dir: RunDir,
+        run_id: str | None = None,
+        zenoh_config: str | None = None,
+    ):
+        """``zenoh_config``: the router's whole Zenoh config file (its listen endpoint,
+        TLS and access control), e.g. from ``safehop deploy generate``."""
         super().__init__(cfg, run_dir)
         self.keys = KeySpace(run_id or run_id_from(run_dir.path.name))
-        self.endpoint = cfg.endpoint
+        self.endpoint = endpoint_of(zenoh_config, "router") if zenoh_config else cfg.endpoint
         extra = self._secure_router() if cfg.secure != "off" else None
         self.bus = Bus(
-            self.keys, "router", self.endpoint, admin=True, sender=COORDINATOR, extra=extra
+            self.keys,
+            "router",
+            self.endpoint,
+            admin=True,
+            sender=COORDINATOR,
+            extra=extra,
+            config_file=zenoh_config,
         )
         self._closed = False
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())

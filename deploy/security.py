@@ -115,10 +115,10 @@ def write_usrpwd(directory: Path, names: list[str], run: str) -> dict[str, dict]
     fragment per process (both readable by their owner only). Returns the ACL subjects."""
     directory.mkdir(parents=True, exist_ok=True)
     users = {name: (f"{name}-{run}", secrets.token_urlsafe(24)) for name in names}
-    _private(directory / DICTIONARY, "".join(f"{u}:{p}\n" for u, p in users.values()))
+    write_private(directory / DICTIONARY, "".join(f"{u}:{p}\n" for u, p in users.values()))
     for name, (user, password) in users.items():
         fragment = {"transport/auth/usrpwd": {"user": user, "password": password}}
-        _private(directory / f"{name}.json", json.dumps(fragment, indent=2))
+        write_private(directory / f"{name}.json", json.dumps(fragment, indent=2))
     return {name: {"usernames": [user]} for name, (user, _) in users.items()}
 
 
@@ -157,7 +157,7 @@ def write_certificates(
         return builder.sign(issuer_key, hashes.SHA256())
 
     def save(stem: str, key, cert) -> None:
-        _private(
+        write_private(
             directory / f"{stem}.key",
             key.private_bytes(
                 serialization.Encoding.PEM,
@@ -185,7 +185,7 @@ def write_certificates(
             "connect_certificate": str(directory / f"{name}.pem"),
             "enable_mtls": True,
         }
-        _private(directory / f"{name}.json", json.dumps({"transport/link/tls": tls}, indent=2))
+        write_private(directory / f"{name}.json", json.dumps({"transport/link/tls": tls}, indent=2))
     return {name: {"cert_common_names": [name]} for name in names}
 
 
@@ -217,7 +217,8 @@ def _san(host: str):
         return x509.DNSName(host)
 
 
-def _private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
+    """Write ``text`` to a file only its owner can read."""
     path.unlink(missing_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as f:

@@ -1,0 +1,381 @@
+"""`safehop deploy generate --hosts FILE`: everything a placement of router, simulator and
+nodes on real hosts needs — Zenoh configs (TLS and access control where enabled),
+credentials, the run's settings, systemd units, a docker-compose file and Kubernetes
+manifests. Pure: files only (docs/deploy.md is the guide).
+
+The hosts file (TOML)::
+
+    run = "ant6-k1"                 # run id: the coordinator's run directory is named so
+    task = "manyagent_ant_6x1"
+    kappa = 1
+    secure = "mtls"                 # off | usrpwd | mtls
+    port = 7447
+    install_dir = "/etc/safehop"    # where this output is copied on every host
+    state_dir = "/var/lib/safehop"  # run directory and saved states
+    safehop = "safehop"             # the command on the hosts
+    image = "safehop:latest"        # container image (compose, Kubernetes)
+
+    [hosts]
+    router = "10.0.0.1"
+    sim = "10.0.0.2"
+    nodes = ["10.0.0.3", "10.0.0.4"]  # node i runs on nodes[i % len(nodes)]
+
+    [config]                        # any run setting (safehop train --set KEY=VALUE)
+    steps = 160000
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from bus.keys import KeySpace
+from deploy import security
+
+K8S_ROUTER = "safehop-router"  # the router's Service name inside the cluster
+GUIDE = "docs/deploy.md"
+
+
+class DeployError(ValueError):
+    pass
+
+
+@dataclass
+class Placement:
+    run: str
+    task: str
+    kappa: int
+    router: str
+    sim: str
+    nodes: list[str]
+    secure: str = "mtls"
+    port: int = 7447
+    graph: str = "body"
+    install_dir: str = "/etc/safehop"
+    state_dir: str = "/var/lib/safehop"
+    safehop: str = "safehop"
+    image: str = "safehop:latest"
+    config: dict = field(default_factory=dict)
+
+    def node_host(self, i: int) -> str:
+        return self.nodes[i % len(self.nodes)]
+
+    def host_of(self, name: str) -> str:
+        if name == "sim":
+            return self.sim
+        return self.node_host(int(name.removeprefix("node_")))
+
+    @property
+    def scheme(self) -> str:
+        return "tls" if self.secure == "mtls" else "tcp"
+
+
+def read_hosts(path: str | Path) -> Placement:
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise DeployError(f"hosts file {path}: {err}") from None
+    hosts = raw.pop("hosts", None)
+    if not isinstance(hosts, dict) or not {"router", "sim", "nodes"} <= set(hosts):
+        raise DeployError(f"hosts file {path}: needs a [hosts] table with router, sim, nodes")
+    nodes = hosts["nodes"] if isinstance(hosts["nodes"], list) else [hosts["nodes"]]
+    missing = [k for k in ("run", "task", "kappa") if k not in raw]
+    if missing or not nodes:
+        raise DeployError(f"hosts file {path}: give {', '.join(missing) or 'at least one node'}")
+    try:
+        place = Placement(router=hosts["router"], sim=hosts["sim"], nodes=nodes, **raw)
+        KeySpace(place.run)
+    except (TypeError, ValueError) as err:
+        raise DeployError(f"hosts file {path}: {err}") from None
+    if place.secure not in security.MODES:
+        raise DeployError(f"hosts file {path}: secure must be one of {security.MODES}")
+    return place
+
+
+def generate(place: Placement, out: str | Path, hoods: list[tuple[int, ...]]) -> list[Path]:
+    """Write everything under ``out``; returns the files written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    keys = KeySpace(place.run)
+    names = security.process_names(len(hoods))
+    router_extra, clients = _security(place, out, names, keys, hoods)
+    written = [_write(out / "run.toml", _run_toml(place))]
+    for variant, router_at in (("zenoh", place.router), ("k8s-zenoh", K8S_ROUTER)):
+        listen = place.router if variant == "zenoh" else "0.0.0.0"
+        router = {
+            "mode": "router",
+            "listen": {"endpoints": [f"{place.scheme}/{listen}:{place.port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+        written.append(_write(out / variant / "router.json5", _nest(router, router_extra)))
+        for name in names:
+            client = {
+                "mode": "client",
+                "connect": {
+                    "endpoints": [f"{place.scheme}/{router_at}:{place.port}"],
+                    "timeout_ms": 30000,
+                },
+                "scouting": {"multicast": {"enabled": False}},
+            }
+            cfg = _nest(client, clients.get(name, {}))
+            written.append(_write(out / variant / f"{name}.json5", cfg, private=True))
+    written += _systemd(place, out, names)
+    written.append(_write(out / "compose" / "docker-compose.yml", _compose(place, names)))
+    written.append(_write(out / "k8s" / "safehop.yaml", _kubernetes(place, out, names)))
+    written.append(_write(out / "PLACEMENT.txt", _placement(place, names)))
+    return written
+
+
+def commands(place: Placement, n_agents: int) -> dict[str, list[str]]:
+    """Every process's command line, as its unit runs it."""
+    zenoh_dir = "zenoh"
+    inst, state = place.install_dir, place.state_dir
+    cmd = shlex.split(place.safehop)
+    out = {
+        "coordinator": cmd
+        + ["coordinator", "--run-dir", f"{state}/{place.run}", "--config", f"{inst}/run.toml"]
+        + ["--zenoh-config", f"{inst}/{zenoh_dir}/router.json5", "--no-progress"],
+        "sim": cmd
+        + ["sim", "--run", place.run, "--zenoh-config", f"{inst}/{zenoh_dir}/sim.json5"]
+        + ["--save-dir", f"{state}/sim"],
+    }
+    for i in range(n_agents):
+        out[f"node_{i}"] = cmd + [
+            "node",
+            "--agent",
+            str(i),
+            "--run",
+            place.run,
+            "--zenoh-config",
+            f"{inst}/{zenoh_dir}/node_{i}.json5",
+            "--save-dir",
+            f"{state}/nodes",
+        ]
+    return out
+
+
+# ------------------------------------------------------------------ security
+
+
+def _security(place, out: Path, names, keys, hoods) -> tuple[dict, dict[str, dict]]:
+    """Router settings and each client's settings, as nested dicts, with paths where the
+    files will be on the hosts (install_dir)."""
+    if place.secure == "off":
+        return {}, {}
+    secrets = out / "secrets"
+    if place.secure == "usrpwd":
+        subjects = security.write_usrpwd(secrets, names, place.run)
+        router = security.usrpwd_router(secrets)
+    else:
+        hosts = sorted({place.router, K8S_ROUTER, "localhost", "127.0.0.1"})
+        subjects = security.write_certificates(secrets, names, hosts)
+        router = security.mtls_router(secrets)
+    router["access_control"] = security.access_control(keys, hoods, subjects)
+    local, remote = str(secrets), f"{place.install_dir}/secrets"
+
+    def relocate(fragment: dict) -> dict:
+        return json.loads(json.dumps(fragment).replace(local, remote))
+
+    clients = {}
+    for name in names:  # the fragments go into the client configs, with the hosts' paths
+        fragment = secrets / f"{name}.json"
+        clients[name] = relocate(security.load_fragment(fragment))
+        fragment.unlink()
+    return relocate(router), clients
+
+
+def _nest(base: dict, fragment: dict) -> dict:
+    """``base`` with each ``a/b/c: value`` of the fragment set at that path."""
+    out = json.loads(json.dumps(base))
+    for path, value in fragment.items():
+        node = out
+        *parents, last = path.split("/")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = value
+    return out
+
+
+# ------------------------------------------------------------------ files
+
+
+def _run_toml(place: Placement) -> str:
+    settings = {"task": place.task, "kappa": place.kappa, "graph": place.graph}
+    settings.update(place.config)
+    settings["transport"] = "zenoh"
+    lines = ["# the run's settings; the coordinator serves them to every process"]
+    for k, v in _flat(settings):
+        lines.append(f"{k} = {json.dumps(v)}")  # JSON scalars and arrays are TOML values
+    return "\n".join(lines) + "\n"
+
+
+def _flat(table: dict, prefix: str = ""):
+    """(dotted key, value) pairs of a nested table: {"learner": {"x": 1}} -> learner.x."""
+    for k, v in table.items():
+        if isinstance(v, dict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def _systemd(place: Placement, out: Path, names: list[str]) -> list[Path]:
+    written = []
+    cmds = commands(place, len(names) - 1)
+    for name in ["coordinator", *names]:
+        host = place.router if name == "coordinator" else place.host_of(name)
+        after = "network-online.target"
+        restart = "no" if name == "coordinator" else "on-failure"
+        unit = "\n".join(
+            [
+                "[Unit]",
+                f"Description=safehop {name} of run {place.run} (host {host})",
+                f"After={after}",
+                f"Wants={after}",
+                "",
+                "[Service]",
+                f"ExecStart={shlex.join(cmds[name])}",
+                # a killed process is started again and rejoins (crash recovery)
+                f"Restart={restart}",
+                "RestartSec=2",
+                "StateDirectory=safehop",
+                "",
+                "[Install]",
+                "WantedBy=multi-user.target",
+                "",
+            ]
+        )
+        written.append(_write(out / "systemd" / f"safehop-{name.replace('_', '-')}.service", unit))
+    return written
+
+
+def _compose(place: Placement, names: list[str]) -> str:
+    """All processes on one Docker host (host networking: the configs' addresses hold)."""
+    cmds = commands(place, len(names) - 1)
+    volumes = [
+        f"{place.install_dir}:{place.install_dir}:ro",
+        f"{place.state_dir}:{place.state_dir}",
+    ]
+    services = {}
+    for name in ["coordinator", *names]:
+        services[name.replace("_", "-")] = {
+            "image": place.image,
+            "command": cmds[name][len(shlex.split(place.safehop)) :],
+            "entrypoint": shlex.split(place.safehop),
+            "network_mode": "host",
+            "volumes": list(volumes),
+            "restart": "no" if name == "coordinator" else "on-failure",
+            **({} if name == "coordinator" else {"depends_on": ["coordinator"]}),
+        }
+    return yaml.safe_dump({"name": f"safehop-{place.run}", "services": services}, sort_keys=False)
+
+
+def _kubernetes(place: Placement, out: Path, names: list[str]) -> str:
+    """A namespace, the configs and secrets, the router's Service and one Deployment per
+    process, pinned to its host (kubernetes.io/hostname)."""
+    ns = f"safehop-{place.run}".lower()
+    inst = place.install_dir
+    files = {p.name: p.read_text() for p in sorted((out / "k8s-zenoh").glob("*.json5"))}
+    files["run.toml"] = (out / "run.toml").read_text()
+    # the authority's key stays with the operator
+    secrets = {
+        p.name: p.read_text()
+        for p in sorted((out / "secrets").glob("*"))
+        if p.name != f"{security.CA}.key"
+    }
+    docs: list[dict] = [
+        {"apiVersion": "v1", "kind": "Namespace", "metadata": {"name": ns}},
+        {
+            "apiVersion": "v1",
+            "kind": "Secret",
+            "metadata": {"name": "safehop-config", "namespace": ns},
+            "type": "Opaque",
+            "stringData": {**files, **secrets},
+        },
+        {
+            "apiVersion": "v1",
+            "kind": "Service",
+            "metadata": {"name": K8S_ROUTER, "namespace": ns},
+            "spec": {
+                "selector": {"app": "safehop", "role": "coordinator"},
+                "ports": [{"name": "zenoh", "port": place.port, "targetPort": place.port}],
+            },
+        },
+    ]
+    cmds = commands(place, len(names) - 1)
+    for name in ["coordinator", *names]:
+        host = place.router if name == "coordinator" else place.host_of(name)
+        docs.append(_deployment(place, ns, name, host, cmds[name], inst))
+    return yaml.safe_dump_all(docs, sort_keys=False)
+
+
+def _deployment(place, ns: str, name: str, host: str, cmd: list[str], inst: str) -> dict:
+    role = name.replace("_", "-")
+    # the one Secret holds the configs and the credentials, flat; it is mounted where the
+    # commands and the configs look for them
+    mounts = [
+        {"name": "config", "mountPath": f"{inst}/zenoh"},
+        {"name": "config", "mountPath": f"{inst}/secrets"},
+        {"name": "config", "mountPath": f"{inst}/run.toml", "subPath": "run.toml"},
+        {"name": "state", "mountPath": place.state_dir},
+    ]
+    return {
+        "apiVersion": "apps/v1",
+        "kind": "Deployment",
+        "metadata": {"name": f"safehop-{role}", "namespace": ns},
+        "spec": {
+            "replicas": 1,
+            "selector": {"matchLabels": {"app": "safehop", "role": role}},
+            "template": {
+                "metadata": {"labels": {"app": "safehop", "role": role}},
+                "spec": {
+                    "nodeSelector": {"kubernetes.io/hostname": host},
+                    "containers": [
+                        {
+                            "name": role,
+                            "image": place.image,
+                            "command": cmd,
+                            "volumeMounts": mounts,
+                            **(
+                                {"ports": [{"containerPort": place.port}]}
+                                if name == "coordinator"
+                                else {}
+                            ),
+                        }
+                    ],
+                    "volumes": [
+                        {"name": "config", "secret": {"secretName": "safehop-config"}},
+                        {"name": "state", "emptyDir": {}},
+                    ],
+                },
+            },
+        },
+    }
+
+
+def _placement(place: Placement, names: list[str]) -> str:
+    lines = [
+        f"safehop run {place.run}: {place.task}, kappa {place.kappa}, secure {place.secure}",
+        f"copy this directory to {place.install_dir} on every host, then:",
+        f"  {place.router}: systemctl start safehop-coordinator",
+    ]
+    for name in names:
+        lines.append(f"  {place.host_of(name)}: systemctl start safehop-{name.replace('_', '-')}")
+    if place.secure == "mtls":
+        lines.append("secrets/ca.key signs certificates: keep it off the hosts")
+    lines.append(f"guide: {GUIDE}")
+    return "\n".join(lines) + "\n"
+
+
+def _write(path: Path, content: str | dict, private: bool = False) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = content if isinstance(content, str) else json.dumps(content, indent=2) + "\n"
+    if private:
+        security.write_private(path, text)
+    else:
+        path.write_text(text)
+    return path

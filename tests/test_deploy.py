@@ -1,0 +1,152 @@
+"""`safehop deploy generate`: every generated file parses (Zenoh accepts every config), and a
+cluster spread over network namespaces — one "host" per process, each with its own IP —
+runs from the generated Zenoh configs and unit commands, over mTLS with the generated
+access control, and trains exactly like the in-process trainer."""
+
+import configparser
+import json
+import shlex
+import subprocess
+import sys
+import time
+import tomllib
+
+import pytest
+import yaml
+import zenoh
+
+from coordinator.cli import main
+from coordinator.config import load_config
+from coordinator.rundir import RunDir
+from coordinator.runners import start_run
+from deploy import netns
+from tests.cluster_util import ROOT
+from tests.test_cluster import cfg, deterministic
+from tests.test_netns import SETTINGS, skip_loudly
+
+HOSTS = """
+run = "{run}"
+task = "{task}"
+kappa = 1
+secure = "{secure}"
+install_dir = "{out}"
+state_dir = "{state}"
+safehop = "{safehop}"
+
+[hosts]
+router = "{router}"
+sim = "{sim}"
+nodes = [{nodes}]
+
+[config]
+{config}
+"""
+
+
+def write_hosts(
+    path, out, state, router, sim, nodes, task="manyagent_ant_6x1", secure="mtls", config=""
+):
+    path.write_text(
+        HOSTS.format(
+            run="deploytest",
+            task=task,
+            secure=secure,
+            out=out,
+            state=state,
+            safehop=f"{sys.executable} -m coordinator.cli",
+            router=router,
+            sim=sim,
+            nodes=", ".join(f'"{n}"' for n in nodes),
+            config=config,
+        )
+    )
+    return path
+
+
+@pytest.mark.parametrize("secure", ["mtls", "usrpwd", "off"])
+def test_every_generated_file_parses(tmp_path, secure):
+    out = tmp_path / "out"
+    hosts = write_hosts(
+        tmp_path / "hosts.toml",
+        out,
+        "/var/lib/safehop",
+        "10.0.0.1",
+        "10.0.0.2",
+        ["10.0.0.3", "10.0.0.4"],
+        secure=secure,
+    )
+    assert main(["deploy", "generate", str(out), "--hosts", str(hosts)]) == 0
+    configs = sorted(out.glob("*zenoh/*.json5"))
+    assert len(configs) == 2 * 8  # router, sim, 6 nodes; host and Kubernetes variants
+    for path in configs:
+        json.loads(path.read_text())
+        zenoh.Config.from_file(str(path))  # Zenoh itself accepts it
+    router = json.loads((out / "zenoh" / "router.json5").read_text())
+    assert ("access_control" in router) == (secure != "off")
+    units = sorted((out / "systemd").glob("*.service"))
+    assert len(units) == 8
+    for path in units:
+        unit = configparser.ConfigParser(interpolation=None)
+        unit.read(path)
+        assert shlex.split(unit["Service"]["ExecStart"])[0] == sys.executable
+    compose = yaml.safe_load((out / "compose" / "docker-compose.yml").read_text())
+    assert len(compose["services"]) == 8
+    docs = list(yaml.safe_load_all((out / "k8s" / "safehop.yaml").read_text()))
+    kinds = [d["kind"] for d in docs]
+    assert kinds[:3] == ["Namespace", "Secret", "Service"] and kinds.count("Deployment") == 8
+    assert "ca.key" not in docs[1]["stringData"]
+    run_cfg = load_config(out / "run.toml")
+    assert (run_cfg.task, run_cfg.kappa, run_cfg.transport) == ("manyagent_ant_6x1", 1, "zenoh")
+    tomllib.loads((out / "run.toml").read_text())
+
+
+def test_hosts_file_errors_name_the_problem(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('run = "x"\ntask = "manyagent_ant_6x1"\nkappa = 1\n')
+    assert main(["deploy", "generate", str(tmp_path / "o"), "--hosts", str(bad)]) == 2
+    assert "[hosts] table" in capsys.readouterr().err
+
+
+def test_a_cluster_over_namespaces_runs_from_the_generated_configs(tmp_path):
+    reason = netns.unavailable()
+    if reason:
+        skip_loudly(reason)
+    prefix, names = f"sd{time.time_ns() % 10000}", netns.members(2)
+    out, state = tmp_path / "deploy", tmp_path / "state"
+    ips = [f"{netns.SUBNET}.{10 + k}" for k in range(len(names))]
+    settings = {k: v for k, v in SETTINGS.items() if k != "task"}  # the hosts file names it
+    config = "\n".join(f"{k} = {v}" for k, v in {**settings, "steps": 1600}.items())
+    hosts = write_hosts(
+        tmp_path / "hosts.toml",
+        out,
+        state,
+        netns.ROUTER_IP,
+        ips[0],
+        ips[1:],
+        task="halfcheetah_2x3",
+        config=config,
+    )
+    assert main(["deploy", "generate", str(out), "--hosts", str(hosts)]) == 0
+    for sub in ("sim", "nodes"):
+        (state / sub).mkdir(parents=True)
+    netns.up(prefix, names)
+    procs = []
+    try:
+        for unit, ns in [("coordinator", "r"), ("sim", "sim"), ("node-0", "n0"), ("node-1", "n1")]:
+            parser = configparser.ConfigParser(interpolation=None)
+            parser.read(out / "systemd" / f"safehop-{unit}.service")
+            cmd = ["ip", "netns", "exec", f"{prefix}{ns}"]
+            cmd += shlex.split(parser["Service"]["ExecStart"])
+            log = (tmp_path / f"{unit}.log").open("w")
+            procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT))
+        assert procs[0].wait(timeout=300) == 0, (tmp_path / "coordinator.log").read_text()[-3000:]
+        node_log = (tmp_path / "node-1.log").read_text()
+        assert f"connected to tls/{netns.ROUTER_IP}:7447" in node_log
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+        netns.down(prefix, names)
+    start_run(cfg("inproc", steps=1600), tmp_path / "inproc").run(progress=False)
+    expected = deterministic(RunDir(tmp_path / "inproc").read_metrics())
+    assert deterministic(RunDir(state / "deploytest").read_metrics()) == expected
