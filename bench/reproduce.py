@@ -1,0 +1,211 @@
+"""The paper's experiments at a reduced budget, on the Zenoh cluster, with the numbers the
+paper could not give (messages and bytes per agent per step). Resumable: finished runs are
+skipped, a run cut short resumes from its checkpoint, and a larger ``--steps`` extends
+every run. At the end it writes docs/results.md and the curves.
+
+    python -m bench.reproduce [--steps 60000] [--seeds 0 1] [--only kappa presets velocity]
+                              [--root runs/reproduce] [--report-only]
+
+Groups:
+- kappa:    Scal-MAPPO-L on manyagent_ant_6x1 with κ = 0, 1, 2, 3 and the diameter (5)
+- presets:  scal-mappo-l, mappo-l, happo, ippo on manyagent_ant_2x3, 3x2 and 6x1
+- velocity: mappo-l on ant_2x4_velocity (SafePO's published setting)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from coordinator.cluster import free_endpoint
+from coordinator.config import load_config
+from coordinator.plots import plot_runs
+from coordinator.rundir import RunDir
+from coordinator.runners import resume_run, start_run
+from coordinator.traffic import traffic_report
+
+# the paper's PPO settings (coordinator defaults) with a shorter rollout, so that a small
+# budget still holds a dozen updates
+SETTINGS = {"num_envs": 8, "rollout_length": 500, "transport": "zenoh"}
+FINAL_ITERATIONS = 3  # "final" reward and cost: the mean over the last iterations
+RESULTS = Path("docs/results.md")  # the analysis (by hand), next to the generated tables
+TABLES = Path("docs/results/tables.md")
+
+
+@dataclass(frozen=True)
+class Experiment:
+    group: str
+    task: str
+    preset: str
+    kappa: int | None
+    seed: int
+
+    @property
+    def name(self) -> str:
+        k = "" if self.kappa is None else f"-k{self.kappa}"
+        return f"{self.group}-{self.task}-{self.preset}{k}-s{self.seed}"
+
+    @property
+    def setting(self) -> str:
+        """The experiment without its seed: what the table groups by."""
+        k = "" if self.kappa is None else f" κ={self.kappa}"
+        return f"{self.task} {self.preset}{k}"
+
+
+def experiments(seeds: list[int], only: list[str]) -> list[Experiment]:
+    out = []
+    for seed in seeds:
+        if "kappa" in only:
+            out += [
+                Experiment("kappa", "manyagent_ant_6x1", "scal-mappo-l", k, seed)
+                for k in (0, 1, 2, 3, 5)
+            ]
+        if "presets" in only:
+            for task in ("manyagent_ant_2x3", "manyagent_ant_3x2", "manyagent_ant_6x1"):
+                out.append(Experiment("presets", task, "scal-mappo-l", 1, seed))
+                out += [
+                    Experiment("presets", task, p, None, seed) for p in ("mappo-l", "happo", "ippo")
+                ]
+        if "velocity" in only:
+            out.append(Experiment("velocity", "ant_2x4_velocity", "mappo-l", None, seed))
+    return out
+
+
+def run_one(exp: Experiment, root: Path, steps: int) -> Path:
+    """Run (or resume, or extend) one experiment to ``steps`` env steps."""
+    path = root / exp.name
+    per_iteration = SETTINGS["num_envs"] * SETTINGS["rollout_length"]
+    steps = max(per_iteration, steps // per_iteration * per_iteration)
+    if (path / "checkpoint.pt").is_file():
+        done = len(RunDir(path).read_metrics()) * per_iteration
+        if done >= steps:
+            return path
+        runner = resume_run(path, steps=steps, endpoint=free_endpoint())
+    else:
+        if path.exists():  # started but never checkpointed: start over
+            for f in sorted(path.rglob("*"), reverse=True):
+                f.unlink() if f.is_file() else f.rmdir()
+            path.rmdir()
+        over = {
+            **SETTINGS,
+            "task": exp.task,
+            "preset": exp.preset,
+            "seed": exp.seed,
+            "steps": steps,
+            "endpoint": free_endpoint(),
+        }
+        if exp.kappa is not None:
+            over["kappa"] = exp.kappa
+        runner = start_run(load_config(None, over), path)
+    print(f"{exp.name}: to {steps} steps", flush=True)
+    runner.run(progress=False)
+    return path
+
+
+# ------------------------------------------------------------------ report
+
+
+def summarise(path: Path) -> dict:
+    rows = RunDir(path).read_metrics()
+    last = rows[-FINAL_ITERATIONS:]
+
+    def final(col: str) -> float:
+        vals = [float(r[col]) for r in last if math.isfinite(float(r[col]))]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    wall = sum(float(r["wall_time_s"]) for r in rows)
+    steps = int(rows[-1]["env_steps"])
+    rep = traffic_report(path)
+    agents = rep["agents"]
+    return {
+        "steps": steps,
+        "reward": final("episode_reward"),
+        "cost": final("episode_cost_mean"),
+        "wall_s": wall,
+        "steps_per_s": steps / wall,
+        "msgs_in_per_agent_step": np.mean([a["state_msgs_in_per_step"] for a in agents]),
+        "bytes_in_per_agent_step": np.mean([a["bytes_in_per_step"] for a in agents]),
+        "counts_match_model": all(a["matches_model"] for a in agents),
+    }
+
+
+def spread(values: list[float]) -> str:
+    vals = [v for v in values if math.isfinite(v)]
+    if not vals:
+        return "n/a"
+    if len(vals) == 1:
+        return f"{vals[0]:.1f}"
+    return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}"
+
+
+def table(exps: list[Experiment], root: Path) -> list[str]:
+    settings: dict[str, list[dict]] = {}
+    for exp in exps:
+        if (root / exp.name / "metrics.csv").is_file():
+            settings.setdefault(exp.setting, []).append(summarise(root / exp.name))
+    lines = [
+        "| setting | seeds | env steps | final reward | final cost | wall s | env-steps/s "
+        "| state msgs in / agent / step | bytes in / agent / step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, runs in settings.items():
+        lines.append(
+            f"| {name} | {len(runs)} | {runs[0]['steps']} | {spread([r['reward'] for r in runs])} "
+            f"| {spread([r['cost'] for r in runs])} | {np.mean([r['wall_s'] for r in runs]):.0f} "
+            f"| {np.mean([r['steps_per_s'] for r in runs]):.0f} "
+            f"| {np.mean([r['msgs_in_per_agent_step'] for r in runs]):.2f} "
+            f"| {np.mean([r['bytes_in_per_agent_step'] for r in runs]):.0f} |"
+        )
+    return lines
+
+
+def report(exps: list[Experiment], root: Path, out: Path, seconds: float) -> dict:
+    """Curves per group (PNG) and the tables; returns the summaries for docs/results.md."""
+    figures = out.parent / "results"
+    tables = {}
+    for group in ("kappa", "presets", "velocity"):
+        runs = [e for e in exps if e.group == group and (root / e.name / "metrics.csv").is_file()]
+        if not runs:
+            continue
+        for task in sorted({e.task for e in runs}):
+            dirs = [root / e.name for e in runs if e.task == task]
+            target = figures / f"{group}-{task}"
+            plot_runs(dirs, target)
+        tables[group] = table(runs, root)
+    return {"tables": tables, "figures": str(figures), "seconds": seconds}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=60_000, help="env steps per run")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--only", nargs="+", default=["kappa", "presets", "velocity"])
+    parser.add_argument("--root", type=Path, default=Path("runs/reproduce"))
+    parser.add_argument("--report-only", action="store_true", help="tables from runs done")
+    parser.add_argument("--json", type=Path, help="also write the summaries here")
+    args = parser.parse_args()
+    exps = experiments(args.seeds, args.only)
+    start = time.perf_counter()
+    if not args.report_only:
+        for k, exp in enumerate(exps):
+            print(f"[{k + 1}/{len(exps)}] ", end="")
+            run_one(exp, args.root, args.steps)
+    rep = report(exps, args.root, RESULTS, time.perf_counter() - start)
+    text = [f"# Generated by `python -m bench.reproduce` ({args.steps} env steps per run)"]
+    for group, lines in rep["tables"].items():
+        text += ["", f"## {group}", "", *lines]
+    TABLES.parent.mkdir(parents=True, exist_ok=True)
+    TABLES.write_text("\n".join(text) + "\n")
+    print("\n".join(text))
+    if args.json:
+        args.json.write_text(json.dumps(rep, indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()
