@@ -62,14 +62,16 @@ def assert_equal(a, b, where):
         assert a == b, where
 
 
-def kill_during_second_rollout(run, child: str, killed: list) -> threading.Thread:
+def kill_during_second_rollout(
+    run, child: str, killed: list, sig: int = signal.SIGKILL
+) -> threading.Thread:
     def killer():
         rows = RunDir(run.run_dir.path)
         while len(rows.read_metrics()) < 1:
             time.sleep(0.05)
         time.sleep(0.4)  # the second rollout is under way
         proc = run.cluster.children[child]
-        os.kill(proc.pid, signal.SIGKILL)
+        os.kill(proc.pid, sig)
         killed.append(proc.pid)
 
     thread = threading.Thread(target=killer, daemon=True)
@@ -90,6 +92,17 @@ def test_a_killed_process_is_restarted_and_the_run_ends_as_if_nothing_happened(
     log = (tmp_path / "killed" / "logs" / f"{child}.log").read_text()
     assert log.count("connected to") == 2 and "resuming after iteration 1" in log
     assert_same_run(tmp_path / "killed", uninterrupted)
+
+
+def test_a_hung_node_is_replaced_once_its_lease_runs_out(tmp_path, uninterrupted):
+    # SIGSTOP: alive but silent; the simulator's step wait outlasts the 10 s lease
+    run = start_run(cfg("zenoh", step_timeout_s=60.0, **OVER), tmp_path / "hung")
+    stopped: list[int] = []
+    thread = kill_during_second_rollout(run, "node_0", stopped, signal.SIGSTOP)
+    run.run(progress=False)
+    thread.join(timeout=5)
+    assert stopped and run.restarts == 1
+    assert_same_run(tmp_path / "hung", uninterrupted)
 
 
 def test_a_restarted_coordinator_resumes_the_cluster_from_the_run_directory(
