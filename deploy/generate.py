@@ -275,27 +275,12 @@ def _compose(place: Placement, names: list[str]) -> str:
 
 
 def _kubernetes(place: Placement, out: Path, names: list[str]) -> str:
-    """A namespace, the configs and secrets, the router's Service and one Deployment per
-    process, pinned to its host (kubernetes.io/hostname)."""
+    """A namespace, one Secret per process (its config and credentials only: a pod cannot
+    read another process's key), the router's Service and one Deployment per process,
+    pinned to its host (kubernetes.io/hostname), keeping its saved state on that host."""
     ns = f"safehop-{place.run}".lower()
-    inst = place.install_dir
-    files = {p.name: p.read_text() for p in sorted((out / "k8s-zenoh").glob("*.json5"))}
-    files["run.toml"] = (out / "run.toml").read_text()
-    # the authority's key stays with the operator
-    secrets = {
-        p.name: p.read_text()
-        for p in sorted((out / "secrets").glob("*"))
-        if p.name != f"{security.CA}.key"
-    }
     docs: list[dict] = [
         {"apiVersion": "v1", "kind": "Namespace", "metadata": {"name": ns}},
-        {
-            "apiVersion": "v1",
-            "kind": "Secret",
-            "metadata": {"name": "safehop-config", "namespace": ns},
-            "type": "Opaque",
-            "stringData": {**files, **secrets},
-        },
         {
             "apiVersion": "v1",
             "kind": "Service",
@@ -309,47 +294,70 @@ def _kubernetes(place: Placement, out: Path, names: list[str]) -> str:
     cmds = commands(place, len(names) - 1)
     for name in ["coordinator", *names]:
         host = place.router if name == "coordinator" else place.host_of(name)
-        docs.append(_deployment(place, ns, name, host, cmds[name], inst))
+        role = name.replace("_", "-")
+        docs.append(
+            {
+                "apiVersion": "v1",
+                "kind": "Secret",
+                "metadata": {"name": f"safehop-{role}", "namespace": ns},
+                "type": "Opaque",
+                "stringData": _pod_files(out, name),
+            }
+        )
+        docs.append(_deployment(place, ns, name, host, cmds[name]))
     return yaml.safe_dump_all(docs, sort_keys=False)
 
 
-def _deployment(place, ns: str, name: str, host: str, cmd: list[str], inst: str) -> dict:
+def _pod_files(out: Path, name: str) -> dict[str, str]:
+    """What process ``name``'s pod may read: its Kubernetes config, its key and
+    certificate (or the router's dictionary), the CA certificate; the run's settings for
+    the coordinator."""
+    stem = security.ROUTER if name == "coordinator" else name
+    files = {f"{stem}.json5": (out / "k8s-zenoh" / f"{stem}.json5").read_text()}
+    own = [f"{stem}.key", f"{stem}.pem", f"{security.CA}.pem"]
+    if name == "coordinator":
+        own.append(security.DICTIONARY)
+        files["run.toml"] = (out / "run.toml").read_text()
+    for fname in own:
+        path = out / "secrets" / fname
+        if path.is_file():
+            files[fname] = path.read_text()
+    return files
+
+
+def _deployment(place, ns: str, name: str, host: str, cmd: list[str]) -> dict:
     role = name.replace("_", "-")
-    # the one Secret holds the configs and the credentials, flat; it is mounted where the
-    # commands and the configs look for them
+    inst = place.install_dir
+    # the pod's Secret is mounted where the commands and the configs look for its files
     mounts = [
         {"name": "config", "mountPath": f"{inst}/zenoh"},
         {"name": "config", "mountPath": f"{inst}/secrets"},
-        {"name": "config", "mountPath": f"{inst}/run.toml", "subPath": "run.toml"},
         {"name": "state", "mountPath": place.state_dir},
     ]
+    if name == "coordinator":
+        mounts.append({"name": "config", "mountPath": f"{inst}/run.toml", "subPath": "run.toml"})
+    container = {"name": role, "image": place.image, "command": cmd, "volumeMounts": mounts}
+    if name == "coordinator":
+        container["ports"] = [{"containerPort": place.port}]
     return {
         "apiVersion": "apps/v1",
         "kind": "Deployment",
         "metadata": {"name": f"safehop-{role}", "namespace": ns},
         "spec": {
             "replicas": 1,
+            "strategy": {"type": "Recreate"},  # never two of the same process at once
             "selector": {"matchLabels": {"app": "safehop", "role": role}},
             "template": {
                 "metadata": {"labels": {"app": "safehop", "role": role}},
                 "spec": {
                     "nodeSelector": {"kubernetes.io/hostname": host},
-                    "containers": [
-                        {
-                            "name": role,
-                            "image": place.image,
-                            "command": cmd,
-                            "volumeMounts": mounts,
-                            **(
-                                {"ports": [{"containerPort": place.port}]}
-                                if name == "coordinator"
-                                else {}
-                            ),
-                        }
-                    ],
+                    "containers": [container],
                     "volumes": [
-                        {"name": "config", "secret": {"secretName": "safehop-config"}},
-                        {"name": "state", "emptyDir": {}},
+                        {"name": "config", "secret": {"secretName": f"safehop-{role}"}},
+                        {
+                            "name": "state",
+                            "hostPath": {"path": place.state_dir, "type": "DirectoryOrCreate"},
+                        },
                     ],
                 },
             },

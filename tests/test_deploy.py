@@ -93,8 +93,17 @@ def test_every_generated_file_parses(tmp_path, secure):
     assert len(compose["services"]) == 8
     docs = list(yaml.safe_load_all((out / "k8s" / "safehop.yaml").read_text()))
     kinds = [d["kind"] for d in docs]
-    assert kinds[:3] == ["Namespace", "Secret", "Service"] and kinds.count("Deployment") == 8
-    assert "ca.key" not in docs[1]["stringData"]
+    assert kinds[:2] == ["Namespace", "Service"] and kinds.count("Deployment") == 8
+    secrets = {d["metadata"]["name"]: d["stringData"] for d in docs if d["kind"] == "Secret"}
+    assert len(secrets) == 8
+    assert all("ca.key" not in files for files in secrets.values())
+    if secure == "mtls":  # a pod holds its own key only
+        assert sorted(secrets["safehop-node-3"]) == [
+            "ca.pem",
+            "node_3.json5",
+            "node_3.key",
+            "node_3.pem",
+        ]
     run_cfg = load_config(out / "run.toml")
     assert (run_cfg.task, run_cfg.kappa, run_cfg.transport) == ("manyagent_ant_6x1", 1, "zenoh")
     tomllib.loads((out / "run.toml").read_text())
