@@ -33,7 +33,8 @@ from coordinator.traffic import traffic_report
 # the paper's PPO settings (coordinator defaults) with a shorter rollout, so that a small
 # budget still holds a dozen updates
 SETTINGS = {"num_envs": 16, "rollout_length": 250, "transport": "zenoh"}
-FINAL_ITERATIONS = 3  # "final" reward and cost: the mean over the last iterations
+# "final" reward and cost: the mean over the last iterations (4 x 250 steps: one episode)
+FINAL_ITERATIONS = 4
 RESULTS = Path("docs/results.md")  # the analysis (by hand), next to the generated tables
 TABLES = Path("docs/results/tables.md")
 
