@@ -93,6 +93,43 @@ def endpoint_of(file: str, mode: str) -> str:
     return endpoints[0]
 
 
+class RawSession:
+    """A bare session: raw bytes in and out, no header and no guard. For tools and tests
+    that must meet the router as an outsider would (floods, access-control probes)."""
+
+    def __init__(
+        self, mode: str, endpoint: str, extra: dict | None = None, timeout_ms: int = 30000
+    ):
+        conf = make_config(mode, endpoint, extra=extra)
+        if mode == "client":
+            conf.insert_json5("connect/timeout_ms", str(timeout_ms))
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as err:
+            raise ConnectionError(
+                f"cannot open a zenoh {mode} session on {endpoint}: {err}"
+            ) from None
+        self._declared: list = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Blocking on a full queue, like the Bus (Zenoh's default would drop)."""
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def subscribe(self, key_expr: str, on_sample: Callable[[str, bytes], None]) -> None:
+        """``on_sample(key, payload)`` for every sample on ``key_expr`` (wildcards allowed)."""
+        self._declared.append(
+            self.session.declare_subscriber(
+                key_expr, lambda s: on_sample(str(s.key_expr), s.payload.to_bytes())
+            )
+        )
+
+    def close(self) -> None:
+        for d in self._declared:
+            with contextlib.suppress(Exception):
+                d.undeclare()
+        self.session.close()
+
+
 class Bus:
     """One process's view of the bus. Received samples land in ``inbox`` as raw bytes and
     are decoded by the consumer (``recv``), so a Zenoh callback never does real work.

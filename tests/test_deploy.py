@@ -13,8 +13,8 @@ import tomllib
 
 import pytest
 import yaml
-import zenoh
 
+from bus.session import make_config
 from coordinator.cli import main
 from coordinator.config import load_config
 from coordinator.rundir import RunDir
@@ -80,7 +80,7 @@ def test_every_generated_file_parses(tmp_path, secure):
     assert len(configs) == 2 * 8  # router, sim, 6 nodes; host and Kubernetes variants
     for path in configs:
         json.loads(path.read_text())
-        zenoh.Config.from_file(str(path))  # Zenoh itself accepts it
+        make_config("router" if path.stem == "router" else "client", None, file=str(path))
     router = json.loads((out / "zenoh" / "router.json5").read_text())
     assert ("access_control" in router) == (secure != "off")
     units = sorted((out / "systemd").glob("*.service"))

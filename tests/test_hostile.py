@@ -8,12 +8,11 @@ import threading
 import time
 
 import numpy as np
-import zenoh
 
 from bus.codec import decode, encode
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace
 from bus.schema import Header, unwrap, wrap
-from bus.session import make_config
+from bus.session import RawSession
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from tests.test_cluster import cfg, deterministic
@@ -32,8 +31,8 @@ class Fuzzer:
         self.expected: dict[str, int] = {}  # process -> refusals it must count
         self.subscribers = self._subscribers(hoods)
         self.sent, self.frozen = 0, False
-        self.session = zenoh.open(make_config("client", endpoint))
-        self.sub = self.session.declare_subscriber(keys.prefix + "/**", self._keep)
+        self.session = RawSession("client", endpoint)
+        self.session.subscribe(keys.prefix + "/**", self._keep)
         self.rng = np.random.default_rng(7)
 
     def _subscribers(self, hoods) -> dict[str, list[str]]:
@@ -50,15 +49,15 @@ class Fuzzer:
         out[k.ctl("start")] = [SIMULATOR]
         return out
 
-    def _keep(self, sample: zenoh.Sample) -> None:
+    def _keep(self, key: str, payload: bytes) -> None:
         if self.frozen:  # only real messages, not the flood's own
             return
-        kept = self.captured.setdefault(str(sample.key_expr), [])
+        kept = self.captured.setdefault(key, [])
         if len(kept) < 50:
-            kept.append(sample.payload.to_bytes())
+            kept.append(payload)
 
     def send(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session.put(key, payload)
         self.sent += 1
         for proc in self.subscribers[key]:
             self.expected[proc] = self.expected.get(proc, 0) + 1
@@ -118,7 +117,6 @@ class Fuzzer:
                     self.send(key, self.rng.bytes(64))
 
     def close(self) -> None:
-        self.sub.undeclare()
         self.session.close()
 
 

@@ -9,10 +9,9 @@ import sys
 import time
 
 import pytest
-import zenoh
 
 from bus.keys import KeySpace
-from bus.session import make_config
+from bus.session import RawSession
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from deploy import security
@@ -40,14 +39,12 @@ def router(request, tmp_path):
         fragment = security.mtls_router(tmp_path)
         endpoint = security.tls_endpoint(endpoint)
     fragment["access_control"] = security.access_control(KEYS, hoods, subjects)
-    sessions = [zenoh.open(make_config("router", endpoint, extra=fragment))]
+    sessions = [RawSession("router", endpoint, extra=fragment)]
 
     def client(name: str | None = None, extra: dict | None = None):
         if name is not None:
             extra = security.load_fragment(tmp_path / f"{name}.json")
-        conf = make_config("client", endpoint, extra=extra)
-        conf.insert_json5("connect/timeout_ms", "3000")
-        sessions.append(zenoh.open(conf))
+        sessions.append(RawSession("client", endpoint, extra=extra, timeout_ms=3000))
         return sessions[-1]
 
     client.mode, client.dir = request.param, tmp_path
@@ -59,7 +56,7 @@ def router(request, tmp_path):
 def received(session, keys: list[str]) -> list[str]:
     got: list[str] = []
     for key in keys:
-        session.declare_subscriber(key, lambda s: got.append(str(s.key_expr)))
+        session.subscribe(key, lambda k, _: got.append(k))
     return got
 
 
@@ -91,7 +88,7 @@ def test_a_spoofed_action_is_dropped_at_the_router(router):
 
 
 def test_a_client_without_valid_credentials_cannot_connect(router):
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(ConnectionError):
         router(extra={})
     fragment = security.load_fragment(router.dir / "node_0.json")
     if router.mode == "usrpwd":
@@ -100,7 +97,7 @@ def test_a_client_without_valid_credentials_cannot_connect(router):
         other = router.dir / "other"
         security.write_certificates(other, ["node_0"], ["127.0.0.1"])
         fragment = security.load_fragment(other / "node_0.json")
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(ConnectionError):
         router(extra=fragment)
 
 
