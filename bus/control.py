@@ -52,6 +52,11 @@ class Rewind(Exception):
         self.position = position
 
 
+def ready(position: Position) -> dict:
+    """The report a process sends when it has loaded its state for ``position``."""
+    return {"iteration": position.iteration, "epoch": position.epoch, "ready": True}
+
+
 def rewind_from(message: dict) -> Rewind:
     return Rewind(Position(message["epoch"], message["iteration"]))
 

@@ -21,7 +21,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bus.control import START, Position, Rewind, iteration_file, keep_latest, rewind_from
+from bus.control import (
+    START,
+    Position,
+    Rewind,
+    iteration_file,
+    keep_latest,
+    ready,
+    rewind_from,
+)
 from bus.keys import COORDINATOR
 from bus.schema import columns_problem, group_problem, token_check
 from bus.session import Bus
@@ -51,8 +59,8 @@ def run_node(
     for j in hood:
         bus.guard.expect(bus.keys.state(j), _state_check(sizes, last_seq, state_dims[j]))
         bus.subscribe(bus.keys.state(j))
-    samples = cfg.rollout_length * cfg.num_envs
-    bus.guard.expect(bus.keys.token(agent), token_check(agent, len(state_dims), samples))
+    check = token_check(agent, len(state_dims), cfg.steps_per_iteration)
+    bus.guard.expect(bus.keys.token(agent), check)
     bus.subscribe(bus.keys.token(agent))
     bus.subscribe(bus.keys.ctl("stop"))
     bus.subscribe(bus.keys.ctl("rewind"))
@@ -74,17 +82,13 @@ def run_node(
         bus.epoch = position.epoch
         node = _Node(bus, learner, cfg, hood, sequential, save_dir, position.iteration)
         if position.epoch > 0:
-            bus.put(bus.keys.report(agent), {"iteration": position.iteration, **_ready(bus)})
+            bus.put(bus.keys.report(agent), ready(position))
         try:
             node.run()
             return
         except Rewind as rewind:
             print(f"node {agent}: {rewind}", flush=True)
             position = rewind.position
-
-
-def _ready(bus: Bus) -> dict:
-    return {"epoch": bus.epoch, "ready": True}
 
 
 def _load(save_dir: Path | None, agent: int, iteration: int) -> dict:

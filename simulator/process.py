@@ -16,7 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from bus.control import START, Position, Rewind, iteration_file, keep_latest, rewind_from
+from bus.control import (
+    START,
+    Position,
+    Rewind,
+    iteration_file,
+    keep_latest,
+    ready,
+    rewind_from,
+)
 from bus.keys import SIMULATOR
 from bus.schema import columns_problem, group_problem
 from bus.session import Bus
@@ -52,8 +60,7 @@ def run_simulator(
                 _load(groups, save_dir, position.iteration)
             bus.epoch = position.epoch
             if position.epoch > 0:
-                ready = {"iteration": position.iteration, "epoch": bus.epoch, "ready": True}
-                bus.put(bus.keys.report(SIMULATOR), ready)
+                bus.put(bus.keys.report(SIMULATOR), ready(position))
             _wait_ctl(bus, "start", wait_start)
             _simulate(bus, cfg, groups, position.iteration, save_dir)
             _wait_ctl(bus, "stop", cfg.train_timeout_s)
