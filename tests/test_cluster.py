@@ -41,6 +41,22 @@ def cfg(transport, **over):
     return load_config(None, base)
 
 
+# cfg()'s settings as `--set KEY=VALUE` values, for runs started from the command line
+CLI_SETTINGS = {
+    "task": '"halfcheetah_2x3"',
+    "num_envs": 4,
+    "rollout_length": 200,
+    "episode_length": 200,
+    "learner.minibatches": 4,
+    "env_groups": 2,
+    "startup_timeout_s": 120,
+}
+
+
+def cli_sets(settings: dict) -> list[str]:
+    return [x for k, v in settings.items() for x in ("--set", f"{k}={v}")]
+
+
 def deterministic(rows):
     return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
 

@@ -21,8 +21,8 @@ from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from deploy import netns
 from tests.cluster_util import ROOT
-from tests.test_cluster import cfg, deterministic
-from tests.test_netns import SETTINGS, skip_loudly
+from tests.test_cluster import CLI_SETTINGS, cfg, deterministic
+from tests.test_netns import skip_loudly
 
 HOSTS = """
 run = "{run}"
@@ -123,7 +123,7 @@ def test_a_cluster_over_namespaces_runs_from_the_generated_configs(tmp_path):
     prefix, names = f"sd{time.time_ns() % 10000}", netns.members(2)
     out, state = tmp_path / "deploy", tmp_path / "state"
     ips = [f"{netns.SUBNET}.{10 + k}" for k in range(len(names))]
-    settings = {k: v for k, v in SETTINGS.items() if k != "task"}  # the hosts file names it
+    settings = {k: v for k, v in CLI_SETTINGS.items() if k != "task"}  # the hosts file has it
     config = "\n".join(f"{k} = {v}" for k, v in {**settings, "steps": 1600}.items())
     hosts = write_hosts(
         tmp_path / "hosts.toml",

@@ -13,18 +13,9 @@ from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from deploy import netns
 from tests.cluster_util import ROOT
-from tests.test_cluster import cfg, deterministic
+from tests.test_cluster import CLI_SETTINGS, cfg, cli_sets, deterministic
 
 N_AGENTS = 2  # halfcheetah_2x3
-SETTINGS = {
-    "task": '"halfcheetah_2x3"',
-    "num_envs": 4,
-    "rollout_length": 200,
-    "episode_length": 200,
-    "learner.minibatches": 4,
-    "env_groups": 2,
-    "startup_timeout_s": 120,
-}
 
 
 def skip_loudly(reason: str):
@@ -69,8 +60,7 @@ def test_nodes_in_their_own_namespaces_over_impaired_links_train_like_loopback(
     cmd = ["ip", "netns", "exec", f"{prefix}r", sys.executable, "-m", "coordinator.cli"]
     cmd += ["train", "--run-dir", str(run), "--steps", "1600", "--no-progress"]
     cmd += ["--endpoint", f"tcp/{router_ip}:7447", "--set", f'netns="{prefix}"']
-    for key, value in SETTINGS.items():
-        cmd += ["--set", f"{key}={value}"]
+    cmd += cli_sets(CLI_SETTINGS)
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     if not impaired.use_netem:

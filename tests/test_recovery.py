@@ -16,18 +16,9 @@ import torch
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from tests.cluster_util import ROOT, free_endpoint
-from tests.test_cluster import cfg, deterministic
+from tests.test_cluster import CLI_SETTINGS, cfg, cli_sets, deterministic
 
 OVER = {"rollout_length": 200, "steps": 3200}  # 4 iterations of 4 copies x 200 steps
-# tests.test_cluster.cfg as command-line settings
-SETTINGS = {
-    "task": '"halfcheetah_2x3"',
-    "num_envs": 4,
-    "episode_length": 200,
-    "learner.minibatches": 4,
-    "startup_timeout_s": 90,
-    "env_groups": 2,
-}
 
 
 @pytest.fixture(scope="module")
@@ -120,10 +111,10 @@ def test_a_node_started_again_by_hand_rejoins_and_the_run_resumes(tmp_path, unin
     """`safehop coordinator`, `safehop sim` and `safehop node` in separate shells; node 1
     is killed and its operator starts it again with the same command."""
     run, endpoint = tmp_path / "byhand", free_endpoint()
-    sets = {**SETTINGS, **OVER}
+    sets = {**CLI_SETTINGS, **OVER}
     coord = spawn(
         ["coordinator", "--run-dir", str(run), "--endpoint", endpoint, "--no-progress"]
-        + [x for k, v in sets.items() for x in ("--set", f"{k}={v}")],
+        + cli_sets(sets),
         tmp_path / "coordinator.log",
     )
     common = ["--connect", endpoint, "--run", run.name]

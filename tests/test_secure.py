@@ -18,7 +18,7 @@ from deploy import security
 from simulator.graph import make_graph
 from simulator.tasks import make_task
 from tests.cluster_util import ROOT, free_endpoint
-from tests.test_cluster import cfg, deterministic
+from tests.test_cluster import CLI_SETTINGS, cfg, cli_sets, deterministic
 
 KEYS = KeySpace("secured")
 
@@ -106,16 +106,7 @@ def test_secure_runs_train_exactly_like_a_plain_run(tmp_path):
     run = tmp_path / "usrpwd"
     base = cfg("zenoh", **over)
     cmd = [sys.executable, "-m", "coordinator.cli", "train", "--secure", "--run-dir", str(run)]
-    sets = {
-        "task": '"halfcheetah_2x3"',
-        "num_envs": 4,
-        "rollout_length": 200,
-        "episode_length": 200,
-        "learner.minibatches": 4,
-        "env_groups": 2,
-    }
-    for k, v in sets.items():
-        cmd += ["--set", f"{k}={v}"]
+    cmd += cli_sets(CLI_SETTINGS)
     cmd += ["--steps", "1600", "--endpoint", base.endpoint, "--no-progress"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
