@@ -17,8 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,8 @@ from coordinator.plots import plot_runs
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import traffic_report
+from simulator.graph import make_graph
+from simulator.tasks import make_task
 
 # the paper's PPO settings (coordinator defaults) with a shorter rollout, so that a small
 # budget still holds a dozen updates
@@ -79,6 +80,34 @@ def experiments(seeds: list[int], only: list[str]) -> list[Experiment]:
     return out
 
 
+def overrides(exp: Experiment, steps: int) -> dict:
+    over = {**SETTINGS, "task": exp.task, "preset": exp.preset, "seed": exp.seed, "steps": steps}
+    if exp.kappa is not None:
+        over["kappa"] = exp.kappa
+    return over
+
+
+def behaviour(exp: Experiment) -> str:
+    """What a run computes: its configuration with the preset's name replaced by what the
+    preset fixes (update scheme, Lagrangian, κ). Two experiments with the same behaviour
+    are one run under two names, e.g. MAPPO-L and Scal-MAPPO-L at κ = diameter."""
+    cfg = load_config(None, overrides(exp, steps=SETTINGS["num_envs"] * SETTINGS["rollout_length"]))
+    graph = make_graph(make_task(cfg.task), cfg.graph)
+    fields = asdict(cfg)
+    for name in ("preset", "kappa", "steps", "endpoint"):
+        fields.pop(name)
+    fields["scheme"] = cfg.preset_spec.scheme
+    fields["kappa"] = cfg.resolved_kappa(graph.diameter)
+    fields["learner"] = asdict(cfg.learner_config())
+    return json.dumps(fields, sort_keys=True)
+
+
+def shared_runs(exps: list[Experiment]) -> dict[Experiment, Experiment]:
+    """Each experiment's run: the first experiment in ``exps`` with the same behaviour."""
+    first: dict[str, Experiment] = {}
+    return {exp: first.setdefault(behaviour(exp), exp) for exp in exps}
+
+
 def run_one(exp: Experiment, root: Path, steps: int) -> Path:
     """Run (or resume, or extend) one experiment to ``steps`` env steps."""
     path = root / exp.name
@@ -94,16 +123,7 @@ def run_one(exp: Experiment, root: Path, steps: int) -> Path:
             for f in sorted(path.rglob("*"), reverse=True):
                 f.unlink() if f.is_file() else f.rmdir()
             path.rmdir()
-        over = {
-            **SETTINGS,
-            "task": exp.task,
-            "preset": exp.preset,
-            "seed": exp.seed,
-            "steps": steps,
-            "endpoint": free_endpoint(),
-        }
-        if exp.kappa is not None:
-            over["kappa"] = exp.kappa
+        over = {**overrides(exp, steps), "endpoint": free_endpoint()}
         runner = start_run(load_config(None, over), path)
     print(f"{exp.name}: to {steps} steps", flush=True)
     runner.run(progress=False)
@@ -146,41 +166,51 @@ def spread(values: list[float]) -> str:
     return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}"
 
 
-def table(exps: list[Experiment], root: Path) -> list[str]:
+def table(exps: list[Experiment], root: Path, runs: dict[Experiment, Experiment]) -> list[str]:
     settings: dict[str, list[dict]] = {}
     for exp in exps:
-        if (root / exp.name / "metrics.csv").is_file():
-            settings.setdefault(exp.setting, []).append(summarise(root / exp.name))
+        run = runs[exp]
+        if (root / run.name / "metrics.csv").is_file():
+            label = exp.setting
+            if run.setting != exp.setting:
+                label += f" (the run of {run.setting})"
+            settings.setdefault(label, []).append(summarise(root / run.name))
     lines = [
         "| setting | seeds | env steps | final reward | final cost | wall s | env-steps/s "
         "| state msgs in / agent / step | bytes in / agent / step |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for name, runs in settings.items():
+    for name, summaries in settings.items():
+        steps = sorted({r["steps"] for r in summaries})
         lines.append(
-            f"| {name} | {len(runs)} | {runs[0]['steps']} | {spread([r['reward'] for r in runs])} "
-            f"| {spread([r['cost'] for r in runs])} | {np.mean([r['wall_s'] for r in runs]):.0f} "
-            f"| {np.mean([r['steps_per_s'] for r in runs]):.0f} "
-            f"| {np.mean([r['msgs_in_per_agent_step'] for r in runs]):.2f} "
-            f"| {np.mean([r['bytes_in_per_agent_step'] for r in runs]):.0f} |"
+            f"| {name} | {len(summaries)} | {'/'.join(map(str, steps))} "
+            f"| {spread([r['reward'] for r in summaries])} "
+            f"| {spread([r['cost'] for r in summaries])} "
+            f"| {np.mean([r['wall_s'] for r in summaries]):.0f} "
+            f"| {np.mean([r['steps_per_s'] for r in summaries]):.0f} "
+            f"| {np.mean([r['msgs_in_per_agent_step'] for r in summaries]):.2f} "
+            f"| {np.mean([r['bytes_in_per_agent_step'] for r in summaries]):.0f} |"
         )
     return lines
 
 
-def report(exps: list[Experiment], root: Path, out: Path, seconds: float) -> dict:
-    """Curves per group (PNG) and the tables; returns the summaries for docs/results.md."""
+def report(
+    exps: list[Experiment], root: Path, runs: dict[Experiment, Experiment], out: Path
+) -> dict:
+    """Curves per group and task (PNG) and the tables; returns the tables."""
     figures = out.parent / "results"
     tables = {}
     for group in GROUPS:
-        runs = [e for e in exps if e.group == group and (root / e.name / "metrics.csv").is_file()]
-        if not runs:
+        done = [
+            e for e in exps if e.group == group and (root / runs[e].name / "metrics.csv").is_file()
+        ]
+        if not done:
             continue
-        for task in sorted({e.task for e in runs}):
-            dirs = [root / e.name for e in runs if e.task == task]
-            target = figures / f"{group}-{task}"
-            plot_runs(dirs, target)
-        tables[group] = table(runs, root)
-    return {"tables": tables, "figures": str(figures), "seconds": seconds}
+        for task in sorted({e.task for e in done}):
+            dirs = list(dict.fromkeys(root / runs[e].name for e in done if e.task == task))
+            plot_runs(dirs, figures / f"{group}-{task}")
+        tables[group] = table(done, root, runs)
+    return tables
 
 
 def main() -> None:
@@ -193,23 +223,24 @@ def main() -> None:
     parser.add_argument("--report-only", action="store_true", help="tables from runs done")
     parser.add_argument("--json", type=Path, help="also write the summaries here")
     args = parser.parse_args()
+    everything = experiments(args.seeds, GROUPS)
+    runs = shared_runs(everything)  # over every group, so that --only does not change them
     exps = [e for e in experiments(args.seeds, args.only) if not args.tasks or e.task in args.tasks]
-    start = time.perf_counter()
+    todo = list(dict.fromkeys(runs[e] for e in exps))
     if not args.report_only:
-        for k, exp in enumerate(exps):
-            print(f"[{k + 1}/{len(exps)}] ", end="")
+        for k, exp in enumerate(todo):
+            print(f"[{k + 1}/{len(todo)}] ", end="")
             run_one(exp, args.root, args.steps)
     # the tables cover every run done so far, whatever this call ran
-    done = experiments(args.seeds, GROUPS)
-    rep = report(done, args.root, RESULTS, time.perf_counter() - start)
+    tables = report(everything, args.root, runs, RESULTS)
     text = ["# Generated by `python -m bench.reproduce` (every run done so far)"]
-    for group, lines in rep["tables"].items():
+    for group, lines in tables.items():
         text += ["", f"## {group}", "", *lines]
     TABLES.parent.mkdir(parents=True, exist_ok=True)
     TABLES.write_text("\n".join(text) + "\n")
     print("\n".join(text))
     if args.json:
-        args.json.write_text(json.dumps(rep, indent=2, default=float))
+        args.json.write_text(json.dumps(tables, indent=2))
 
 
 if __name__ == "__main__":
