@@ -1,9 +1,11 @@
 """`safehop traffic`: measured messages and bytes per agent next to the analytic model.
 
 Model, per node i over K iterations of T steps with the copies in G env groups: state
-messages in = G·|N_i^κ| per step (plus the initial state of the run: G·|N_i^κ|·(K·T + 1) in
-all), G actions out per step, 1 token in and 1 token out per iteration. Bytes are payload
-bytes, codec framing included.
+messages in = G·|N_i^κ| per step, plus the first state each time the cluster starts (S
+starts: the first, and one per resume): G·|N_i^κ|·(K·T + S) in all; G actions out per step;
+1 token in and 1 token out per iteration. Bytes are payload bytes, codec framing included.
+Counters are cumulative over resumes. A crash recovery re-sends the states and actions of
+the iteration it repeats, so a recovered run's counts exceed the model (honestly).
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ def traffic_report(run_dir: str | Path) -> dict:
     iterations = max(int(r["iteration"]) for r in rows)
     steps = iterations * cfg.rollout_length
     groups = cfg.env_groups
+    starts = max(int(r.get("starts") or 1) for r in rows if int(r["iteration"]) == iterations)
+    sends = steps + starts  # states each node receives per neighbour and group
     totals: dict[tuple, list[int]] = defaultdict(lambda: [0, 0, 0])
     for r in rows:
         if int(r["iteration"]) == iterations:  # counters are cumulative
@@ -58,16 +62,16 @@ def traffic_report(run_dir: str | Path) -> dict:
                 "agent": i,
                 "neighbourhood": list(hood),
                 "state_msgs_in": state_in[0],
-                "state_msgs_in_model": groups * len(hood) * (steps + 1),
-                "state_msgs_in_per_step": state_in[0] / (steps + 1),
-                "state_bytes_in_per_step": state_in[1] / (steps + 1),
+                "state_msgs_in_model": groups * len(hood) * sends,
+                "state_msgs_in_per_step": state_in[0] / sends,
+                "state_bytes_in_per_step": state_in[1] / sends,
                 "action_msgs_out": action_out[0],
                 "action_msgs_out_model": groups * steps,
                 "action_bytes_out_per_step": action_out[1] / steps,
                 "token_msgs_in_per_iteration": token_in[0] / iterations,
                 "token_msgs_out_per_iteration": token_out[0] / iterations,
                 "token_bytes_out_per_iteration": token_out[1] / iterations,
-                "bytes_in_per_step": state_in[1] / (steps + 1) + token_in[1] / steps,
+                "bytes_in_per_step": state_in[1] / sends + token_in[1] / steps,
             }
         )
     for a in agents:
@@ -84,6 +88,7 @@ def traffic_report(run_dir: str | Path) -> dict:
         "kappa": kappa,
         "iterations": iterations,
         "control_steps": steps,
+        "starts": starts,
         "num_envs": cfg.num_envs,
         "env_groups": groups,
         "agents": agents,

@@ -22,6 +22,17 @@ from coordinator.trainer import BaseRunner, episode_stats, train_stats
 from deploy import netns, security
 
 TRAFFIC_FILE = "traffic.csv"
+TRAFFIC_COLUMNS = [
+    "iteration",
+    "process",
+    "direction",
+    "kind",
+    "peer",
+    "messages",
+    "bytes",
+    "array_bytes",
+    "starts",  # cluster starts so far: 1, plus one per resume (each re-sends the first state)
+]
 SUBSCRIPTIONS_FILE = "subscriptions.json"
 # per process, cumulative: peak RSS, CPU seconds, and messages refused (by reason)
 RESOURCES_FILE = "resources.json"
@@ -104,6 +115,12 @@ class ZenohRunner(BaseRunner):
         self.started = False
         self.node_zids: dict[int, str] = {}
         self._stash: list[tuple[str, str, dict]] = []
+        # traffic counters are cumulative over the run: a process's own counters start at
+        # zero when it starts, so what it counted in earlier lives (before a resume or a
+        # restart) is carried here, per process and (direction, kind, peer)
+        self.starts = 1
+        self._carried: dict[str, dict[tuple, list[int]]] = {}
+        self._totals: dict[int, dict[str, dict[tuple, list[int]]]] = {}
 
     # -------------------------------------------------------------- processes
 
@@ -262,10 +279,12 @@ class ZenohRunner(BaseRunner):
             self.keys.ctl("rewind"),
             {"epoch": self.position.epoch, "iteration": self.position.iteration},
         )
-        if self.cluster is not None:
-            for name in names:
-                role, ident = name.split("/")
-                self.cluster.restart("sim" if role == SIMULATOR else f"node_{ident}")
+        for name in names:
+            role, ident = name.split("/")
+            proc = "sim" if role == SIMULATOR else f"node_{ident}"
+            self._carried[proc] = dict(self._totals.get(self.iteration, {}).get(proc, {}))
+            if self.cluster is not None:
+                self.cluster.restart(proc)
         waiting = set(self.expected)
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         while waiting:
@@ -367,26 +386,46 @@ class ZenohRunner(BaseRunner):
         return train_stats(order, per_agent)
 
     def _write_traffic(self, iteration: int) -> None:
+        totals: dict[str, dict[tuple, list[int]]] = {}
+        for proc, rows in self._traffic.items():
+            merged = {key: list(v) for key, v in self._carried.get(proc, {}).items()}
+            for direction, kind, peer, *counts in rows:
+                old = merged.setdefault((direction, kind, peer), [0, 0, 0])
+                merged[(direction, kind, peer)] = [a + b for a, b in zip(old, counts)]
+            totals[proc] = merged
+        self._totals = {k: v for k, v in self._totals.items() if k >= iteration - 2}
+        self._totals[iteration] = totals
         path = self.run_dir.path / TRAFFIC_FILE
         new = not path.exists()
         with path.open("a", newline="") as f:
             w = csv.writer(f)
             if new:
-                w.writerow(
-                    [
-                        "iteration",
-                        "process",
-                        "direction",
-                        "kind",
-                        "peer",
-                        "messages",
-                        "bytes",
-                        "array_bytes",
-                    ]
-                )
-            for proc, rows in self._traffic.items():
-                for row in rows:
-                    w.writerow([iteration, proc, *row])
+                w.writerow(TRAFFIC_COLUMNS)
+            for proc, merged in totals.items():
+                for key in sorted(merged):
+                    w.writerow([iteration, proc, *key, *merged[key], self.starts])
+
+    def _resume_traffic(self) -> None:
+        """A resumed run: carry every process's counters at the checkpoint's iteration and
+        drop the rows of iterations after it (work a crash did not save)."""
+        path = self.run_dir.path / TRAFFIC_FILE
+        if not path.is_file():
+            return
+        with path.open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= self.iteration]
+        at = [r for r in rows if int(r["iteration"]) == self.iteration]
+        for r in at:
+            counts = [int(r["messages"]), int(r["bytes"]), int(r.get("array_bytes") or 0)]
+            self._carried.setdefault(r["process"], {})[(r["direction"], r["kind"], r["peer"])] = (
+                counts
+            )
+        self.starts = max((int(r.get("starts") or 1) for r in at), default=0) + 1
+        tmp = path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=TRAFFIC_COLUMNS, restval=1)
+            w.writeheader()
+            w.writerows(rows)
+        tmp.replace(path)
 
     def _write_subscriptions(self) -> None:
         """What the router itself says each node subscribed to (its admin space)."""
@@ -407,6 +446,7 @@ class ZenohRunner(BaseRunner):
         checkpoint's iteration."""
         self.node_zids = dict(state.get("node_zids", {}))
         self.position = Position(0, self.iteration)
+        self._resume_traffic()
 
     def run(self, progress: bool = True) -> list[dict]:
         try:

@@ -15,6 +15,7 @@ import torch
 
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
+from coordinator.traffic import traffic_report
 from tests.cluster_util import ROOT, free_endpoint
 from tests.test_cluster import CLI_SETTINGS, cfg, cli_sets, deterministic
 
@@ -83,6 +84,13 @@ def test_a_killed_process_is_restarted_and_the_run_ends_as_if_nothing_happened(
     log = (tmp_path / "killed" / "logs" / f"{child}.log").read_text()
     assert log.count("connected to") == 2 and "resuming after iteration 1" in log
     assert_same_run(tmp_path / "killed", uninterrupted)
+    # the restarted process's counters carry on from its first life: every node still got
+    # exactly one token per iteration, and the repeated rollout's messages are counted
+    rep = traffic_report(tmp_path / "killed")
+    for a in rep["agents"]:
+        assert a["token_msgs_in_per_iteration"] == 1 and a["token_msgs_out_per_iteration"] == 1
+        assert a["state_msgs_in"] > a["state_msgs_in_model"]
+        assert a["action_msgs_out"] >= a["action_msgs_out_model"]
 
 
 def test_a_hung_node_is_replaced_once_its_lease_runs_out(tmp_path, uninterrupted):
@@ -105,6 +113,12 @@ def test_a_restarted_coordinator_resumes_the_cluster_from_the_run_directory(
     assert again.iteration == 2
     again.run(progress=False)
     assert_same_run(tmp_path / "resumed", uninterrupted)
+    # counters are cumulative over the resume; the second start re-sent the first state
+    rep = traffic_report(tmp_path / "resumed")
+    assert rep["starts"] == 2 and rep["iterations"] == 4
+    for a in rep["agents"]:
+        assert a["matches_model"], a
+        assert a["state_msgs_in_per_step"] == rep["env_groups"] * len(a["neighbourhood"])
 
 
 def test_a_node_started_again_by_hand_rejoins_and_the_run_resumes(tmp_path, uninterrupted):
