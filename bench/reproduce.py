@@ -34,7 +34,8 @@ from simulator.tasks import make_task
 # the paper's PPO settings (coordinator defaults) with a shorter rollout, so that a small
 # budget still holds a dozen updates
 SETTINGS = {"num_envs": 16, "rollout_length": 250, "transport": "zenoh"}
-# "final" reward and cost: the mean over the last iterations (4 x 250 steps: one episode)
+# "final" reward and cost: the mean over the last quarter of the iterations, and at least
+# the last 4 (4 x 250 steps: one episode); episodes end every 4th iteration
 FINAL_ITERATIONS = 4
 RESULTS = Path("docs/results.md")  # the analysis (by hand), next to the generated tables
 TABLES = Path("docs/results/tables.md")
@@ -135,7 +136,7 @@ def run_one(exp: Experiment, root: Path, steps: int) -> Path:
 
 def summarise(path: Path) -> dict:
     rows = RunDir(path).read_metrics()
-    last = rows[-FINAL_ITERATIONS:]
+    last = rows[-max(FINAL_ITERATIONS, len(rows) // 4) :]
 
     def final(col: str) -> float:
         vals = [float(r[col]) for r in last if math.isfinite(float(r[col]))]
