@@ -34,6 +34,7 @@ from simulator.tasks import make_task
 # the paper's PPO settings (coordinator defaults) with a shorter rollout, so that a small
 # budget still holds a dozen updates
 SETTINGS = {"num_envs": 16, "rollout_length": 250, "transport": "zenoh"}
+PER_ITERATION = SETTINGS["num_envs"] * SETTINGS["rollout_length"]  # env steps
 # "final" reward and cost: the mean over the last quarter of the iterations, and at least
 # the last 4 (4 x 250 steps: one episode); episodes end every 4th iteration
 FINAL_ITERATIONS = 4
@@ -92,7 +93,7 @@ def behaviour(exp: Experiment) -> str:
     """What a run computes: its configuration with the preset's name replaced by what the
     preset fixes (update scheme, Lagrangian, κ). Two experiments with the same behaviour
     are one run under two names, e.g. MAPPO-L and Scal-MAPPO-L at κ = diameter."""
-    cfg = load_config(None, overrides(exp, steps=SETTINGS["num_envs"] * SETTINGS["rollout_length"]))
+    cfg = load_config(None, overrides(exp, steps=PER_ITERATION))
     graph = make_graph(make_task(cfg.task), cfg.graph)
     fields = asdict(cfg)
     for name in ("preset", "kappa", "steps", "endpoint"):
@@ -112,10 +113,9 @@ def shared_runs(exps: list[Experiment]) -> dict[Experiment, Experiment]:
 def run_one(exp: Experiment, root: Path, steps: int) -> Path:
     """Run (or resume, or extend) one experiment to ``steps`` env steps."""
     path = root / exp.name
-    per_iteration = SETTINGS["num_envs"] * SETTINGS["rollout_length"]
-    steps = max(per_iteration, steps // per_iteration * per_iteration)
+    steps = max(PER_ITERATION, steps // PER_ITERATION * PER_ITERATION)
     if (path / "checkpoint.pt").is_file():
-        done = len(RunDir(path).read_metrics()) * per_iteration
+        done = len(RunDir(path).read_metrics()) * PER_ITERATION
         if done >= steps:
             return path
         runner = resume_run(path, steps=steps, endpoint=free_endpoint())

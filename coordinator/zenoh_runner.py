@@ -390,8 +390,9 @@ class ZenohRunner(BaseRunner):
         for proc, rows in self._traffic.items():
             merged = {key: list(v) for key, v in self._carried.get(proc, {}).items()}
             for direction, kind, peer, *counts in rows:
-                old = merged.setdefault((direction, kind, peer), [0, 0, 0])
-                merged[(direction, kind, peer)] = [a + b for a, b in zip(old, counts)]
+                total = merged.setdefault((direction, kind, peer), [0, 0, 0])
+                for k, count in enumerate(counts):
+                    total[k] += count
             totals[proc] = merged
         self._totals = {k: v for k, v in self._totals.items() if k >= iteration - 2}
         self._totals[iteration] = totals
