@@ -24,7 +24,7 @@ import numpy as np
 
 from coordinator.cluster import free_endpoint
 from coordinator.config import load_config
-from coordinator.plots import plot_runs
+from coordinator.plots import episode_mean, plot_runs
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import traffic_report
@@ -35,8 +35,8 @@ from simulator.tasks import make_task
 # budget still holds a dozen updates
 SETTINGS = {"num_envs": 16, "rollout_length": 250, "transport": "zenoh"}
 PER_ITERATION = SETTINGS["num_envs"] * SETTINGS["rollout_length"]  # env steps
-# "final" reward and cost: the mean over the last quarter of the iterations, and at least
-# the last 4 (4 x 250 steps: one episode); episodes end every 4th iteration
+# "final" reward and cost: the mean over the episodes that ended in the last quarter of the
+# iterations, and at least the last 4 (4 x 250 steps: one episode)
 FINAL_ITERATIONS = 4
 RESULTS = Path("docs/results.md")  # the analysis (by hand), next to the generated tables
 TABLES = Path("docs/results/tables.md")
@@ -139,8 +139,7 @@ def summarise(path: Path) -> dict:
     last = rows[-max(FINAL_ITERATIONS, len(rows) // 4) :]
 
     def final(col: str) -> float:
-        vals = [float(r[col]) for r in last if math.isfinite(float(r[col]))]
-        return float(np.mean(vals)) if vals else float("nan")
+        return episode_mean(last, col)
 
     wall = sum(float(r["wall_time_s"]) for r in rows)
     steps = int(rows[-1]["env_steps"])

@@ -23,10 +23,36 @@ def run_label(run_dir: Path) -> str:
     return f"{cfg.task} {cfg.preset} κ={kappa} seed {cfg.seed}"
 
 
-def _finite(xs: list[int], ys: list[float]) -> tuple[list[int], list[float]]:
-    """Iterations in which no episode ended have no reward: leave them out of the line."""
-    pts = [(x, y) for x, y in zip(xs, ys) if math.isfinite(y)]
-    return [x for x, _ in pts], [y for _, y in pts]
+def episode_mean(rows: list[dict], col: str) -> float:
+    """The mean of ``col`` over the episodes that ended in ``rows``. A row's value is the
+    mean over its ``episodes``, so rows are weighted by them: after a copy terminates
+    early it ends its episodes out of phase with the others, one per row, and an unweighted
+    mean would count that one episode as much as the 15 that ended together."""
+    total = count = 0.0
+    for r in rows:
+        value, n = float(r[col]), int(r.get("episodes") or 0)
+        if n > 0 and math.isfinite(value):
+            total, count = total + n * value, count + n
+    return total / count if count else float("nan")
+
+
+def episode_curve(rows: list[dict], col: str, window: int) -> tuple[list[int], list[float]]:
+    """One point per row in which episodes ended: the episode-weighted mean over that row
+    and the ``window - 1`` rows before it (one episode length), i.e. about the latest
+    episode of every copy."""
+    xs, ys = [], []
+    for i, r in enumerate(rows):
+        if int(r.get("episodes") or 0) > 0 and math.isfinite(float(r[col])):
+            xs.append(int(r["env_steps"]))
+            ys.append(episode_mean(rows[max(0, i - window + 1) : i + 1], col))
+    return xs, ys
+
+
+def episode_window(run_dir: Path) -> int:
+    """Rows (iterations) per episode: episode length / rollout length, at least 1."""
+    cfg = load_config(run_dir / CONFIG_FILE)
+    length = cfg.episode_length or make_task(cfg.task).episode_length
+    return max(1, math.ceil(length / cfg.rollout_length))
 
 
 def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
@@ -46,12 +72,11 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
     fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(13, 4.5))
     for d in dirs:
         rows = RunDir(d).read_metrics()
-        steps = [int(r["env_steps"]) for r in rows]
-        label = run_label(d)
+        label, window = run_label(d), episode_window(d)
         for ax, col in ((ax_r, "episode_reward"), (ax_c, "episode_cost_mean")):
-            ax.plot(*_finite(steps, [float(r[col]) for r in rows]), marker="o", label=label)
-    ax_r.set(title="episode reward", xlabel="env steps")
-    ax_c.set(title="episode cost (mean over agents)", xlabel="env steps")
+            ax.plot(*episode_curve(rows, col, window), marker="o", label=label)
+    ax_r.set(title="episode reward (the episodes of the last episode length)", xlabel="env steps")
+    ax_c.set(title="episode cost (mean over agents; same episodes)", xlabel="env steps")
     ax_c.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.tight_layout()
     written = [out / CURVES]

@@ -1,6 +1,10 @@
-"""bench.reproduce runs a configuration once, whatever names it goes by."""
+"""bench.reproduce runs a configuration once, whatever names it goes by, and weights its
+"final" numbers by the episodes behind them."""
+
+import math
 
 from bench.reproduce import GROUPS, Experiment, experiments, shared_runs
+from coordinator.plots import episode_curve, episode_mean
 
 
 def test_presets_that_coincide_share_one_run():
@@ -31,3 +35,29 @@ def test_what_differs_keeps_its_own_run():
     runs = shared_runs([happo, mappo_l, other_seed, k0, ippo_l])
     assert runs[happo] == happo and runs[mappo_l] == mappo_l and runs[other_seed] == other_seed
     assert runs[ippo_l] == k0
+
+
+# iterations 32-40 of a real 2x3 run (16 copies, 4 iterations per episode) in which one
+# copy fell early and then ended its episodes out of phase, one per iteration
+OUT_OF_PHASE = [
+    {"env_steps": 4000 * i, "episodes": n, "episode_cost_mean": c}
+    for i, n, c in [
+        (32, 15, 52.0), (33, 1, 0.0), (34, 0, math.nan), (35, 0, math.nan),
+        (36, 15, 136.0), (37, 1, 371.0), (38, 0, math.nan), (39, 0, math.nan),
+        (40, 15, 53.0),
+    ]
+]  # fmt: skip
+
+
+def test_final_cost_weights_each_iteration_by_its_episodes():
+    weighted = (15 * 52 + 1 * 0 + 15 * 136 + 1 * 371 + 15 * 53) / 47
+    assert math.isclose(episode_mean(OUT_OF_PHASE, "episode_cost_mean"), weighted)
+    assert math.isnan(episode_mean(OUT_OF_PHASE[2:4], "episode_cost_mean"))
+
+
+def test_curve_points_pool_one_episode_length():
+    xs, ys = episode_curve(OUT_OF_PHASE, "episode_cost_mean", window=4)
+    assert xs == [128000, 132000, 144000, 148000, 160000]
+    # the lone episode at iteration 37 joins the 15 of iteration 36 instead of standing alone
+    assert math.isclose(ys[3], (15 * 136 + 371) / 16)
+    assert math.isclose(ys[4], (371 + 15 * 53) / 16)
