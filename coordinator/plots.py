@@ -75,8 +75,8 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
         label, window = run_label(d), episode_window(d)
         for ax, col in ((ax_r, "episode_reward"), (ax_c, "episode_cost_mean")):
             ax.plot(*episode_curve(rows, col, window), marker="o", label=label)
-    ax_r.set(title="episode reward (the episodes of the last episode length)", xlabel="env steps")
-    ax_c.set(title="episode cost (mean over agents; same episodes)", xlabel="env steps")
+    ax_r.set(title="episode reward (the latest episode of each copy)", xlabel="env steps")
+    ax_c.set(title="episode cost (mean over agents, same episodes)", xlabel="env steps")
     ax_c.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.tight_layout()
     written = [out / CURVES]
