@@ -158,10 +158,21 @@ def test_six_agents_through_safehop_train_with_eight_processes(tmp_path):
     assert (run / "curves.png").is_file() and (run / "traffic.csv").is_file()
 
 
+# A shell without job control starts background commands with SIGINT ignored, and Python
+# then installs no KeyboardInterrupt handler: under `./.ci/run &` the Ctrl-C below would be
+# lost. Reset it to the default before exec (the PID stays, so the signal reaches the CLI).
+DEFAULT_SIGINT = [
+    sys.executable,
+    "-c",
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    "os.execv(sys.argv[1], sys.argv[1:])",
+]
+
+
 def test_sigint_mid_rollout_leaves_no_process(tmp_path):
     run = tmp_path / "interrupted"
     proc = subprocess.Popen(
-        _train_cmd(run, free_endpoint(), 4000),
+        DEFAULT_SIGINT + _train_cmd(run, free_endpoint(), 4000),
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -178,7 +189,7 @@ def test_sigint_mid_rollout_leaves_no_process(tmp_path):
         time.sleep(3.0)  # the rollout is under way
         assert len(processes_of_run(run.name)) == 8
         proc.send_signal(2)  # SIGINT, as Ctrl-C
-        proc.wait(timeout=30)
+        assert proc.wait(timeout=30) == 130, "the run was not interrupted"
         time.sleep(0.5)
         assert processes_of_run(run.name) == []
     finally:
