@@ -138,17 +138,14 @@ def summarise(path: Path) -> dict:
     rows = RunDir(path).read_metrics()
     last = rows[-max(FINAL_ITERATIONS, len(rows) // 4) :]
 
-    def final(col: str) -> float:
-        return episode_mean(last, col)
-
     wall = sum(float(r["wall_time_s"]) for r in rows)
     steps = int(rows[-1]["env_steps"])
     rep = traffic_report(path)
     agents = rep["agents"]
     return {
         "steps": steps,
-        "reward": final("episode_reward"),
-        "cost": final("episode_cost_mean"),
+        "reward": episode_mean(last, "episode_reward"),
+        "cost": episode_mean(last, "episode_cost_mean"),
         "wall_s": wall,
         "steps_per_s": steps / wall,
         "msgs_in_per_agent_step": np.mean([a["state_msgs_in_per_step"] for a in agents]),
