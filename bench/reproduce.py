@@ -24,8 +24,8 @@ import numpy as np
 
 from coordinator.cluster import free_endpoint
 from coordinator.config import load_config
-from coordinator.plots import episode_mean, plot_runs
-from coordinator.rundir import RunDir
+from coordinator.plots import plot_runs
+from coordinator.rundir import RunDir, episode_mean
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import traffic_report
 from simulator.graph import make_graph

@@ -3,11 +3,10 @@ curves overlaid, and the bytes each agent receives per step against κ."""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from coordinator.config import ConfigError, load_config
-from coordinator.rundir import CONFIG_FILE, RunDir
+from coordinator.rundir import CONFIG_FILE, RunDir, episode_curve, rows_per_episode
 from coordinator.traffic import TRAFFIC_FILE, plot_bytes_vs_kappa, traffic_report
 from simulator.graph import make_graph
 from simulator.tasks import make_task
@@ -23,36 +22,11 @@ def run_label(run_dir: Path) -> str:
     return f"{cfg.task} {cfg.preset} κ={kappa} seed {cfg.seed}"
 
 
-def episode_mean(rows: list[dict], col: str) -> float:
-    """The mean of ``col`` over the episodes that ended in ``rows``. A row's value is the
-    mean over its ``episodes``, so rows are weighted by them: after a copy terminates
-    early it ends its episodes out of phase with the others, one per row, and an unweighted
-    mean would count that one episode as much as the 15 that ended together."""
-    total = count = 0.0
-    for r in rows:
-        value, n = float(r[col]), int(r.get("episodes") or 0)
-        if n > 0 and math.isfinite(value):
-            total, count = total + n * value, count + n
-    return total / count if count else float("nan")
-
-
-def episode_curve(rows: list[dict], col: str, window: int) -> tuple[list[int], list[float]]:
-    """One point per row in which episodes ended: the episode-weighted mean over that row
-    and the ``window - 1`` rows before it (one episode length), i.e. about the latest
-    episode of every copy."""
-    xs, ys = [], []
-    for i, r in enumerate(rows):
-        if int(r.get("episodes") or 0) > 0 and math.isfinite(float(r[col])):
-            xs.append(int(r["env_steps"]))
-            ys.append(episode_mean(rows[max(0, i - window + 1) : i + 1], col))
-    return xs, ys
-
-
 def episode_window(run_dir: Path) -> int:
-    """Rows (iterations) per episode: episode length / rollout length, at least 1."""
     cfg = load_config(run_dir / CONFIG_FILE)
-    length = cfg.episode_length or make_task(cfg.task).episode_length
-    return max(1, math.ceil(length / cfg.rollout_length))
+    return rows_per_episode(
+        cfg.episode_length or make_task(cfg.task).episode_length, cfg.rollout_length
+    )
 
 
 def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:

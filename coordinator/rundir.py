@@ -30,6 +30,36 @@ TIMING_COLUMNS = (
 )
 
 
+def episode_mean(rows: list[dict], col: str) -> float:
+    """The mean of ``col`` over the episodes that ended in ``rows``. A row's value is the
+    mean over its ``episodes``, so rows are weighted by them: after a copy terminates
+    early it ends its episodes out of phase with the others, one per row, and an unweighted
+    mean would count that one episode as much as the 15 that ended together."""
+    total = count = 0.0
+    for r in rows:
+        value, n = float(r[col]), int(r.get("episodes") or 0)
+        if n > 0 and math.isfinite(value):
+            total, count = total + n * value, count + n
+    return total / count if count else float("nan")
+
+
+def episode_curve(rows: list[dict], col: str, window: int) -> tuple[list[int], list[float]]:
+    """One point per row in which episodes ended: the episode-weighted mean over that row
+    and the ``window - 1`` rows before it (one episode length), i.e. about the latest
+    episode of every copy."""
+    xs, ys = [], []
+    for i, r in enumerate(rows):
+        if int(r.get("episodes") or 0) > 0 and math.isfinite(float(r[col])):
+            xs.append(int(r["env_steps"]))
+            ys.append(episode_mean(rows[max(0, i - window + 1) : i + 1], col))
+    return xs, ys
+
+
+def rows_per_episode(episode_length: int, rollout_length: int) -> int:
+    """Rows (iterations) per episode: episode length / rollout length, at least 1."""
+    return max(1, math.ceil(episode_length / rollout_length))
+
+
 class RunDir:
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -134,20 +164,21 @@ class RunDir:
 
     # ---------------------------------------------------------------- plots
 
-    def plot(self) -> Path:
+    def plot(self, window: int = 1) -> Path:
+        """curves.png: reward and per-agent cost, each point pooled over ``window`` rows
+        (one episode length; see ``episode_curve``)."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
         rows = self.read_metrics()
-        steps = [int(r["env_steps"]) for r in rows]
         fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4))
-        ax_r.plot(steps, [float(r["episode_reward"]) for r in rows], marker="o")
-        ax_r.set(title="episode reward", xlabel="env steps")
+        ax_r.plot(*episode_curve(rows, "episode_reward", window), marker="o")
+        ax_r.set(title="episode reward (the latest episode of each copy)", xlabel="env steps")
         cost_cols = [k for k in (rows[0] if rows else {}) if k.startswith("episode_cost.")]
         for col in cost_cols:
-            ax_c.plot(steps, [float(r[col]) for r in rows], label=col.split(".", 1)[1])
+            ax_c.plot(*episode_curve(rows, col, window), label=col.split(".", 1)[1])
         ax_c.set(title="episode cost per agent", xlabel="env steps")
         if 0 < len(cost_cols) <= 12:
             ax_c.legend(title="agent", fontsize="small")

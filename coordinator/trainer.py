@@ -11,7 +11,7 @@ import torch
 from tqdm import tqdm
 
 from coordinator.config import RunConfig
-from coordinator.rundir import RunDir
+from coordinator.rundir import RunDir, rows_per_episode
 from node.algo import compound_factor
 from node.learner import Learner
 from simulator.env import group_slices, make_groups
@@ -114,7 +114,8 @@ class BaseRunner:
             bar.close()
             self.run_dir.close()
         if self.run_dir.read_metrics():
-            self.run_dir.plot()
+            episode_length = cfg.episode_length or self.task.episode_length
+            self.run_dir.plot(rows_per_episode(episode_length, cfg.rollout_length))
         return rows
 
 

@@ -4,7 +4,7 @@
 import math
 
 from bench.reproduce import GROUPS, Experiment, experiments, shared_runs
-from coordinator.plots import episode_curve, episode_mean
+from coordinator.rundir import episode_curve, episode_mean
 
 
 def test_presets_that_coincide_share_one_run():
@@ -61,3 +61,29 @@ def test_curve_points_pool_one_episode_length():
     # the lone episode at iteration 37 joins the 15 of iteration 36 instead of standing alone
     assert math.isclose(ys[3], (15 * 136 + 371) / 16)
     assert math.isclose(ys[4], (371 + 15 * 53) / 16)
+
+
+def test_run_curves_png_draws_the_pooled_points(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    from coordinator.rundir import RunDir
+
+    drawn = []
+    real_plot = matplotlib.axes.Axes.plot
+    monkeypatch.setattr(
+        matplotlib.axes.Axes,
+        "plot",
+        lambda ax, *args, **kw: drawn.append(args) or real_plot(ax, *args, **kw),
+    )
+    run = RunDir(tmp_path / "run")
+    for r in OUT_OF_PHASE:
+        run.log(
+            {
+                **r,
+                "episode_reward": -r["episode_cost_mean"],
+                "episode_cost.0": r["episode_cost_mean"],
+            }
+        )
+    assert run.plot(window=4).stat().st_size > 10_000
+    pooled = episode_curve(OUT_OF_PHASE, "episode_cost_mean", window=4)
+    assert [list(a) for a in drawn[1]] == [list(p) for p in pooled]
