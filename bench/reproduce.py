@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -108,6 +109,12 @@ def shared_runs(exps: list[Experiment]) -> dict[Experiment, Experiment]:
     """Each experiment's run: the first experiment in ``exps`` with the same behaviour."""
     first: dict[str, Experiment] = {}
     return {exp: first.setdefault(behaviour(exp), exp) for exp in exps}
+
+
+def seeds_done(root: Path) -> set[int]:
+    """The seeds of the runs under ``root`` (their names end in -sSEED)."""
+    found = (re.search(r"-s(\d+)$", d.name) for d in root.glob("*") if d.is_dir())
+    return {int(m.group(1)) for m in found if m}
 
 
 def run_one(exp: Experiment, root: Path, steps: int) -> Path:
@@ -220,7 +227,8 @@ def main() -> None:
     parser.add_argument("--report-only", action="store_true", help="tables from runs done")
     parser.add_argument("--json", type=Path, help="also write the summaries here")
     args = parser.parse_args()
-    everything = experiments(args.seeds, GROUPS)
+    # the report covers every seed run so far, not only the seeds of this call
+    everything = experiments(sorted(set(args.seeds) | seeds_done(args.root)), GROUPS)
     runs = shared_runs(everything)  # over every group, so that --only does not change them
     exps = [e for e in experiments(args.seeds, args.only) if not args.tasks or e.task in args.tasks]
     todo = list(dict.fromkeys(runs[e] for e in exps))

@@ -179,13 +179,7 @@ def test_sigint_mid_rollout_leaves_no_process(tmp_path):
         text=True,
     )
     try:
-        deadline = time.monotonic() + 90
-        while (
-            not (run / "logs" / "node_5.log").exists()
-            or "connected" not in (run / "logs" / "node_5.log").read_text()
-        ):
-            assert time.monotonic() < deadline and proc.poll() is None
-            time.sleep(0.2)
+        _wait_connected(run, proc, "node_5")
         time.sleep(3.0)  # the rollout is under way
         assert len(processes_of_run(run.name)) == 8
         proc.send_signal(2)  # SIGINT, as Ctrl-C
@@ -195,6 +189,40 @@ def test_sigint_mid_rollout_leaves_no_process(tmp_path):
     finally:
         kill_all(processes_of_run(run.name))
         proc.kill()
+
+
+def test_coordinator_killed_mid_rollout_takes_every_child_with_it(tmp_path):
+    # SIGKILL: no handler and no clean-up in the coordinator; the children must notice
+    # (the kernel's parent-death signal) and exit by themselves, router gone and all
+    run = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _train_cmd(run, free_endpoint(), 4000),
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        _wait_connected(run, proc, "node_5")
+        time.sleep(3.0)  # the rollout is under way
+        children = [pid for pid in processes_of_run(run.name) if pid != proc.pid]
+        assert len(children) == 7
+        proc.kill()
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 20
+        while processes_of_run(run.name) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert processes_of_run(run.name) == [], "a child outlived its coordinator by 20 s"
+    finally:
+        kill_all(processes_of_run(run.name))
+        proc.kill()
+
+
+def _wait_connected(run, proc, log_name, timeout=90.0):
+    log = run / "logs" / f"{log_name}.log"
+    deadline = time.monotonic() + timeout
+    while not log.exists() or "connected" not in log.read_text():
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.2)
 
 
 def _by_hand(run, endpoint, settings, agents):

@@ -87,3 +87,12 @@ def test_run_curves_png_draws_the_pooled_points(tmp_path, monkeypatch):
     assert run.plot(window=4).stat().st_size > 10_000
     pooled = episode_curve(OUT_OF_PHASE, "episode_cost_mean", window=4)
     assert [list(a) for a in drawn[1]] == [list(p) for p in pooled]
+
+
+def test_report_finds_every_seed_on_disk(tmp_path):
+    from bench.reproduce import seeds_done
+
+    for name in ("kappa-manyagent_ant_6x1-scal-mappo-l-k0-s0", "presets-x-happo-s12", "notes"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "stray-s3").touch()  # a file, not a run
+    assert seeds_done(tmp_path) == {0, 12}
