@@ -13,13 +13,15 @@ from simulator.tasks import make_task
 
 CURVES = "runs_curves.png"
 BYTES = "bytes_vs_kappa.png"
+LINE_STYLES = ("-", "--", ":", "-.")
 
 
-def run_label(run_dir: Path) -> str:
+def run_setting(run_dir: Path) -> tuple[str, int]:
+    """What a run is, without its seed, and its seed."""
     cfg = load_config(run_dir / CONFIG_FILE)
     task = make_task(cfg.task)
     kappa = cfg.resolved_kappa(make_graph(task, cfg.graph).diameter)
-    return f"{cfg.task} {cfg.preset} κ={kappa} seed {cfg.seed}"
+    return f"{cfg.task} {cfg.preset} κ={kappa}", cfg.seed
 
 
 def episode_window(run_dir: Path) -> int:
@@ -44,11 +46,22 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(13, 4.5))
-    for d in dirs:
+    # one colour per setting, one line style per seed
+    settings = [run_setting(d) for d in dirs]
+    colours = {name: f"C{k % 10}" for k, name in enumerate(dict.fromkeys(n for n, _ in settings))}
+    seeds = sorted({seed for _, seed in settings})
+    for d, (name, seed) in zip(dirs, settings):
         rows = RunDir(d).read_metrics()
-        label, window = run_label(d), episode_window(d)
+        window = episode_window(d)
+        style = {
+            "color": colours[name],
+            "linestyle": LINE_STYLES[seeds.index(seed) % len(LINE_STYLES)],
+            "marker": "o",
+            "markersize": 3,
+            "label": f"{name} seed {seed}",
+        }
         for ax, col in ((ax_r, "episode_reward"), (ax_c, "episode_cost_mean")):
-            ax.plot(*episode_curve(rows, col, window), marker="o", label=label)
+            ax.plot(*episode_curve(rows, col, window), **style)
     ax_r.set(title="episode reward (the latest episode of each copy)", xlabel="env steps")
     ax_c.set(title="episode cost (mean over agents, same episodes)", xlabel="env steps")
     ax_c.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))
