@@ -105,6 +105,10 @@ class RunConfig:
             return int(preset)
         return 1 if self.kappa is None else self.kappa
 
+    def resolved_episode_length(self, task_episode_length: int) -> int:
+        """The configured episode length, or the task's own where none is set."""
+        return self.episode_length or task_episode_length
+
     def learner_config(self) -> LearnerConfig:
         return replace(self.learner, lagrangian=self.preset_spec.lagrangian)
 

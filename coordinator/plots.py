@@ -26,9 +26,8 @@ def run_setting(run_dir: Path) -> tuple[str, int]:
 
 def episode_window(run_dir: Path) -> int:
     cfg = load_config(run_dir / CONFIG_FILE)
-    return rows_per_episode(
-        cfg.episode_length or make_task(cfg.task).episode_length, cfg.rollout_length
-    )
+    episode_length = cfg.resolved_episode_length(make_task(cfg.task).episode_length)
+    return rows_per_episode(episode_length, cfg.rollout_length)
 
 
 def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:

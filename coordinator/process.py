@@ -82,7 +82,7 @@ def _node(bus: Bus, cfg, args: argparse.Namespace, save_dir: Path | None, positi
         hood,
         info["state_dims"],
         info["action_dims"][args.agent],
-        cfg.episode_length or task.episode_length,
+        cfg.resolved_episode_length(task.episode_length),
         cfg.preset_spec.scheme == "sequential",
         save_dir,
         position,

@@ -114,7 +114,7 @@ class BaseRunner:
             bar.close()
             self.run_dir.close()
         if self.run_dir.read_metrics():
-            episode_length = cfg.episode_length or self.task.episode_length
+            episode_length = cfg.resolved_episode_length(self.task.episode_length)
             self.run_dir.plot(rows_per_episode(episode_length, cfg.rollout_length))
         return rows
 
