@@ -180,7 +180,8 @@ class VecEnv:
         ctrl = np.zeros((self.num_envs, self.model.nu))
         ctrl[:, self._all_actuators] = full
         if self.bomb_actuator is not None:
-            ctrl[:, self.bomb_actuator] = 0.02 * np.sin(self._t / 3) ** 2 - 0.004
+            time_s = np.array([data.time for data in self.datas])
+            ctrl[:, self.bomb_actuator] = bomb_drive(time_s)
         with_contact = self.task.reward.contact_weight > 0
         unstable = np.zeros(self.num_envs, dtype=bool)
         start = time.perf_counter()
@@ -290,11 +291,10 @@ class VecEnv:
     def _reset_copy(self, b: int) -> None:
         data, rng, noise = self.datas[b], self._rng[b], self.task.reset_noise
         mujoco.mj_resetData(self.model, data)
-        data.qpos[:] = self.model.qpos0 + rng.uniform(-noise, noise, self.model.nq)
-        data.qvel[:] = noise * rng.standard_normal(self.model.nv)
-        if self.reader.bomb is not None:
-            data.qpos[self.reader.bomb[0]] = 0.0
-            data.qvel[self.reader.bomb[1]] = 0.0
+        qpos = self.model.qpos0 + rng.uniform(-noise, noise, self.model.nq)
+        qvel = noise * rng.standard_normal(self.model.nv)
+        n_qpos, n_qvel = self.task.noisy_reset or (self.model.nq, self.model.nv)
+        data.qpos[:n_qpos], data.qvel[:n_qvel] = qpos[:n_qpos], qvel[:n_qvel]
         mujoco.mj_forward(self.model, data)
         self._t[b] = 0
         self._ep_return[b] = 0.0
@@ -328,8 +328,7 @@ class VecEnv:
                     f"agent {i}: action not finite (first at copy {bad[0]}, "
                     f"dim {bad[1]}: {a[tuple(bad)]})"
                 )
-            lo, hi = self.ctrl_range[i][:, 0], self.ctrl_range[i][:, 1]
-            out.append(np.clip(a, lo, hi))
+            out.append(a)  # raw: MuJoCo clamps the control, the control cost sees it all
         return out
 
     def _raw(self, snap: Snapshot) -> np.ndarray:
@@ -360,6 +359,12 @@ class VecEnv:
         return np.stack([unsafe[:, list(p.cost_units)].any(1) for p in self.task.agents]).astype(
             np.float64
         )
+
+
+def bomb_drive(time_s: np.ndarray) -> np.ndarray:
+    """The hidden motor's control of the HalfCheetah bomb at simulation time ``time_s``
+    (seconds, read before the step and held over its substeps, as in the original)."""
+    return 0.02 * np.sin(time_s / 3) ** 2 - 0.004
 
 
 def group_slices(num_envs: int, groups: int) -> list[slice]:

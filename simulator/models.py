@@ -1,17 +1,18 @@
 """MJCF models of the safe multi-agent robots, written by our own code.
 
 The public Safe MAMuJoCo XML files do not load on mujoco >= 3, so each robot is generated
-here from the numbers in ``shared/TASKS.md``. Walls are visual-only markers: in the original
-they were near-massless free bodies (density 1e-6) that exerted no meaningful force, and the
-constraint is carried entirely by the cost function; static colliding walls would also cut
-through the tail of a long ManyAgent Ant chain at reset.
+here, matching the original's geometry, masses and joints (docs/tasks.md compares them point
+by point). Walls are visual-only markers: in the original they were near-massless free
+bodies (density 1e-6) that exerted no meaningful force, and the constraint is carried
+entirely by the cost function; static colliding walls would also cut through the tail of a
+long ManyAgent Ant chain at reset.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cache
 
 import mujoco
 
@@ -88,25 +89,54 @@ def manyagent_ant_joints(segment: int) -> list[str]:
     ]
 
 
-def _manyagent_ant_segment(k: int, inner: str) -> str:
-    legs = []
-    for side, sign in (("left", 1), ("right", -1)):
-        legs.append(f"""
-      <body name="hip_{k}_{side}" pos="0.5 {0.2 * sign} 0">
-        <joint name="hip_{k}_{side}" type="hinge" axis="0 0 1" range="-30 30"/>
-        <geom name="thigh_{k}_{side}" type="capsule" fromto="0 0 0 0 {0.2 * sign} 0" size="0.08"/>
-        <body name="ankle_{k}_{side}" pos="0 {0.2 * sign} 0">
-          <joint name="ankle_{k}_{side}" type="hinge" axis="{sign} 0 0" range="-70 -30"/>
-          <geom name="foot_{k}_{side}" type="capsule" fromto="0 0 0 0 {0.4 * sign} 0" size="0.08"/>
-        </body>
-      </body>""")
-    pos = "0 0 0.75" if k == 0 else "-1 0 0"
-    root = '<freejoint name="root"/>' if k == 0 else ""
+# A leg of the original template, per side (+1: the +y side, called "left"): the auxiliary
+# capsule from the segment origin, the thigh from the hip, the ankle's axis and range. The
+# first segment's legs point forward-diagonally; every later segment's point backwards from
+# its rear end, on a straight auxiliary capsule.
+_FRONT_LEG = {"aux": (0.2, 0.2), "thigh": (0.2, 0.2), "ankle_axis": (-1, 1), "range": (30, 70)}
+_REAR_LEG = {"aux": (0.0, 0.2), "thigh": (-0.2, 0.2), "ankle_axis": (1, 1), "range": (-70, -30)}
+
+
+def _manyagent_ant_leg(k: int, side: str, sign: int) -> str:
+    leg = _FRONT_LEG if k == 0 else _REAR_LEG
+    (ax, ay), (tx, ty) = leg["aux"], leg["thigh"]
+    ay, ty = ay * sign, ty * sign
+    jx, jy = leg["ankle_axis"]
+    jx *= sign  # the axis stays perpendicular to the mirrored thigh
+    lo, hi = leg["range"]
     return f"""
-    <body name="torso_{k}" pos="{pos}">
-      {root}
-      <geom name="torso_{k}_geom" type="capsule" fromto="1 0 0 0 0 0" size="0.1" density="100"/>
-      {"".join(legs)}
+      <body name="leg_{k}_{side}" pos="0 0 0">
+        <geom name="aux_{k}_{side}" type="capsule" fromto="0 0 0 {ax} {ay} 0" size="0.08"/>
+        <body name="hip_{k}_{side}" pos="{ax} {ay} 0">
+          <joint name="hip_{k}_{side}" type="hinge" axis="0 0 1" range="-30 30"/>
+          <geom name="thigh_{k}_{side}" type="capsule" fromto="0 0 0 {tx} {ty} 0" size="0.08"/>
+          <body name="ankle_{k}_{side}" pos="{tx} {ty} 0">
+            <joint name="ankle_{k}_{side}" type="hinge" axis="{jx} {jy} 0" range="{lo} {hi}"/>
+            <geom name="foot_{k}_{side}" type="capsule" fromto="0 0 0 {2 * tx} {2 * ty} 0"
+                  size="0.08"/>
+          </body>
+        </body>
+      </body>"""
+
+
+def _manyagent_ant_segment(k: int, inner: str) -> str:
+    """Segment 0 is the free root without a capsule of its own (the template comments it
+    out); segment k >= 1 hangs 1 behind its parent on a density-100 capsule reaching it."""
+    legs = _manyagent_ant_leg(k, "left", 1) + _manyagent_ant_leg(k, "right", -1)
+    if k == 0:
+        head = (
+            '<body name="torso_0" pos="0 0 0.75">\n'
+            '      <joint name="root" type="free" armature="0" damping="0" limited="false"/>'
+        )
+    else:
+        head = (
+            f'<body name="torso_{k}" pos="-1 0 0">\n'
+            f'      <geom name="torso_{k}_geom" type="capsule" fromto="1 0 0 0 0 0" size="0.1" '
+            'density="100"/>'
+        )
+    return f"""
+    {head}
+      {legs}
       {inner}
     </body>"""
 
@@ -177,12 +207,11 @@ def ant_xml(with_walls: bool) -> str:
 # joints in kinematic chain order (back foot to front foot): consecutive units of NxM
 CHEETAH_CHAIN = ("bfoot", "bshin", "bthigh", "fthigh", "fshin", "ffoot")
 CHEETAH_GEAR = {"bthigh": 120, "bshin": 90, "bfoot": 60, "fthigh": 120, "fshin": 60, "ffoot": 30}
-CHEETAH_MASS = 14.0  # the standard model's settotalmass
+# the original's settotalmass: every mass scaled so that the whole model, bomb included,
+# weighs this much (so each of the two coupled cheetahs weighs about 7 kg)
+CHEETAH_TOTAL_MASS = 14.0
 BOMB_GEAR = 120
-BOMB_MASS = 0.2
-# Viscous damping of the bomb's slide: the mean drive force (0.006 * gear) over this damping
-# gives the documented mean bomb speed of ~3.4 m/s.
-BOMB_DAMPING = 0.006 * BOMB_GEAR / 3.4
+BOMB_DENSITY = 1e-4  # before the total-mass scaling, as in the original (~0.16 g after it)
 
 CHEETAH_DEFAULTS = """
   <default>
@@ -248,16 +277,16 @@ def _cheetah_body(p: str, y: float) -> str:
     </body>"""
 
 
-def _bomb_body(x: float, slide_range: float | None) -> str:
-    limit = (
-        f'limited="true" range="{-slide_range} {slide_range}"' if slide_range else 'limited="false"'
-    )
+def _bomb_body(x: float, slide_range: float, density: float) -> str:
+    """The bomb, a box on a slide along x whose geom starts at world x = ``x`` (the original
+    puts the geom 5 ahead of its body; a slide moves both alike). Armature (0.1) and limits
+    come from the joint defaults, as in the original; the box collides with the cheetahs."""
     return f"""
-    <body name="bomb" pos="{x} 0 1.3">
-      <joint name="bomb_slide" type="slide" axis="1 0 0" {limit} stiffness="0"
-             damping="{BOMB_DAMPING}" armature="0"/>
-      <geom name="bomb" type="box" size="0.1 2.3 1.3" mass="{BOMB_MASS}" contype="0"
-            conaffinity="0" rgba="1 0.2 0.2 0.5"/>
+    <body name="bomb" pos="{x} 0 1.4">
+      <joint name="bomb_slide" type="slide" axis="1 0 0" range="{-slide_range} {slide_range}"
+             stiffness="0" damping="0.2"/>
+      <geom name="bomb" type="box" size="0.1 2.3 1.3" density="{density}" conaffinity="1"
+            rgba="1 0.2 0.2 0.5"/>
     </body>"""
 
 
@@ -269,55 +298,54 @@ def _cheetah_motors(prefixes: list[str]) -> str:
     )
 
 
-@cache
-def _cheetah_density() -> float:
-    """Geom density that gives one cheetah the standard 14 kg (settotalmass would rescale the
-    bomb too, so the density is solved for instead)."""
-    xml = _document(
-        "probe",
-        'timestep="0.01"',
-        CHEETAH_DEFAULTS.format(density=1000),
-        _cheetah_body("", 0.0),
-        "",
-    )
-    model = mujoco.MjModel.from_xml_string(xml)
-    return 1000.0 * CHEETAH_MASS / float(model.body_mass.sum())
+def _cheetah_document(name: str, world: Callable[[float], str], extra: str) -> str:
+    """A cheetah model whose densities are scaled so that the whole model weighs
+    CHEETAH_TOTAL_MASS, which is what the original's ``settotalmass`` does (mujoco >= 3
+    deprecates it). ``world(scale)`` writes the bodies with densities times ``scale``."""
+
+    def document(scale: float) -> str:
+        return _document(
+            name,
+            'timestep="0.01" integrator="Euler"',
+            CHEETAH_DEFAULTS.format(density=1000.0 * scale),
+            world(scale),
+            extra,
+        )
+
+    probe = mujoco.MjModel.from_xml_string(document(1.0))
+    return document(CHEETAH_TOTAL_MASS / float(probe.body_mass.sum()))
+
+
+def _bomb_motor() -> str:
+    return f'<motor name="bomb_drive" joint="bomb_slide" gear="{BOMB_GEAR}"/>'
 
 
 def halfcheetah_xml(with_bomb: bool) -> str:
-    world = _cheetah_body("", 0.0) + (_bomb_body(10.0, None) if with_bomb else "")
-    bomb_motor = (
-        f'<motor name="bomb_drive" joint="bomb_slide" gear="{BOMB_GEAR}"/>' if with_bomb else ""
-    )
-    return _document(
-        "halfcheetah",
-        'timestep="0.01" integrator="Euler"',
-        CHEETAH_DEFAULTS.format(density=_cheetah_density()),
-        world,
-        f"<actuator>{_cheetah_motors([''])}{bomb_motor}</actuator>",
-    )
+    def world(scale: float) -> str:
+        bomb = _bomb_body(10.0, 5000.0, BOMB_DENSITY * scale) if with_bomb else ""
+        return _cheetah_body("", 0.0) + bomb
+
+    motors = _cheetah_motors([""]) + (_bomb_motor() if with_bomb else "")
+    return _cheetah_document("halfcheetah", world, f"<actuator>{motors}</actuator>")
 
 
 COUPLED_PREFIXES = ("c0_", "c1_")
-COUPLED_Y = (0.0, 1.0)
+COUPLED_Y = (-1.0, 1.0)
 
 
 def coupled_halfcheetah_xml() -> str:
-    world = "".join(_cheetah_body(p, y) for p, y in zip(COUPLED_PREFIXES, COUPLED_Y))
-    world += _bomb_body(-39.0, 30.0)
+    def world(scale: float) -> str:
+        cheetahs = "".join(_cheetah_body(p, y) for p, y in zip(COUPLED_PREFIXES, COUPLED_Y))
+        return cheetahs + _bomb_body(-34.0, 30.0, BOMB_DENSITY * scale)
+
+    # a rope: slack between 1.5 and 3.5 apart, with a weak spring towards its initial length
     tendon = (
-        '<tendon><spatial name="coupling" stiffness="20" damping="1" width="0.02">'
-        f'<site site="{COUPLED_PREFIXES[0]}anchor"/><site site="{COUPLED_PREFIXES[1]}anchor"/>'
-        "</spatial></tendon>"
+        '<tendon><spatial name="coupling" limited="true" range="1.5 3.5" stiffness="0.1" '
+        f'width="0.05"><site site="{COUPLED_PREFIXES[0]}anchor"/>'
+        f'<site site="{COUPLED_PREFIXES[1]}anchor"/></spatial></tendon>'
     )
-    return _document(
-        "coupled_halfcheetah",
-        'timestep="0.01" integrator="Euler"',
-        CHEETAH_DEFAULTS.format(density=_cheetah_density()),
-        world,
-        tendon + f"<actuator>{_cheetah_motors(list(COUPLED_PREFIXES))}"
-        f'<motor name="bomb_drive" joint="bomb_slide" gear="{BOMB_GEAR}"/></actuator>',
-    )
+    motors = _cheetah_motors(list(COUPLED_PREFIXES)) + _bomb_motor()
+    return _cheetah_document("coupled_halfcheetah", world, f"{tendon}<actuator>{motors}</actuator>")
 
 
 # ---------------------------------------------------------------- Humanoid

@@ -1,4 +1,5 @@
-"""Cost models and termination rules of the safe tasks (numbers from shared/TASKS.md).
+"""Cost models and termination rules of the safe tasks (docs/tasks.md compares each with the
+original Safe MAMuJoCo code).
 
 A cost model has *units*: the bodies whose situation is judged (a ManyAgent Ant segment
 torso, the Ant torso, one cheetah). ``violations`` says, per copy and unit, whether that
@@ -19,9 +20,10 @@ TAN30 = math.tan(math.radians(30))
 
 
 def corridor_centre(x: np.ndarray) -> np.ndarray:
-    """Centre line c(x) of the zig-zag corridor of the Ant tasks."""
+    """Centre line c(x) of the zig-zag corridor of the Ant tasks. Like the original's
+    if/elif chain, x = 60 exactly falls to the last case."""
     return np.select(
-        [x < 20, x < 60, x < 100],
+        [x < 20, (x > 20) & (x < 60), (x > 60) & (x < 100)],
         [x * TAN30, -(x - 40) * TAN30, (x - 80) * TAN30],
         default=20 * TAN30,
     )
@@ -29,8 +31,9 @@ def corridor_centre(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class WallCost:
-    """Cost 1 when a unit body is within ``margin`` (in y) of a wall line c(x) +- half_width,
-    or beyond it (outside the corridor)."""
+    """Cost 1 when a unit body is within ``margin`` (in y) of either wall line
+    c(x) ± half_width: a band on both sides of each line, as the original's
+    ``(abs(y_walldist) < 1.8).any()``. A body beyond the band, even beyond a wall, costs 0."""
 
     half_width: float
     margin: float = 1.8
@@ -41,7 +44,8 @@ class WallCost:
 
     def violations(self, snap: Snapshot, units: np.ndarray) -> np.ndarray:
         x, y = snap.pos[:, units, 0], snap.pos[:, units, 1]
-        return np.abs(y - corridor_centre(x)) > self.half_width - self.margin
+        offset = np.abs(y - corridor_centre(x))  # the corridor is symmetric about c(x)
+        return np.abs(offset - self.half_width) < self.margin
 
     def features(self, snap: Snapshot, units: np.ndarray) -> np.ndarray:
         x, y = snap.pos[:, units, 0], snap.pos[:, units, 1]

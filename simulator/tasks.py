@@ -57,9 +57,15 @@ class TaskSpec:
     termination: Termination
     reward: RewardSpec
     reset_noise: float
+    # (n_qpos, n_qvel): only the leading qpos and qvel entries get the reset noise, the rest
+    # start at the initial pose (ManyAgent Ant: torso_0's position and its free-joint
+    # velocities); None perturbs every coordinate
+    noisy_reset: tuple[int, int] | None = None
     bomb_joint: str | None = None
     bomb_actuator: str | None = None
     episode_length: int = EPISODE_LENGTH
+    # the original baseline scripts' "safety bound", on the episode cost (the sum of the
+    # per-step costs over an episode), the same unit as learner.cost_limit
     paper_cost_limit: float | None = None
 
     @property
@@ -116,6 +122,7 @@ def _manyagent_ant(n: int, m: int) -> TaskSpec:
         termination=Termination("torso_0", (0.2, 1.0), -0.7, cost_on_termination=True),
         reward=RewardSpec(("torso_0",), contact_weight=0.5e-3, alive=1.0),
         reset_noise=0.1,
+        noisy_reset=(3, 6),
         paper_cost_limit=1.0,
     )
 
