@@ -14,7 +14,7 @@ from rich.table import Table
 
 from coordinator.config import PRESETS, ConfigError, load_config
 from simulator.graph import GRAPH_KINDS, make_graph
-from simulator.tasks import TaskError, make_task
+from simulator.tasks import TASK_VERSION, TaskError, make_task
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
@@ -24,8 +24,13 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(infos, indent=2))
         return 0
-    table = Table(title="safehop tasks (ManyAgent Ant takes any NxM)")
-    for col in ("task", "agents", "state dims", "action dims", "dt", "diam", "cost"):
+    table = Table(
+        title=f"safehop tasks, version {TASK_VERSION} (ManyAgent Ant takes any NxM)",
+        caption="paper limit: the original baselines' cost limit on the episode cost (the sum "
+        "of the per-step costs over an episode), the unit of learner.cost_limit",
+    )
+    columns = ("task", "agents", "state dims", "action dims", "dt", "diam", "cost", "paper limit")
+    for col in columns:
         table.add_column(col, overflow="fold")
     for info in infos:
         table.add_row(
@@ -36,6 +41,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
             str(info["dt"]),
             str(info["diameter"]),
             info["cost"],
+            "-" if info["paper_cost_limit"] is None else f"{info['paper_cost_limit']:g}",
         )
     Console(width=160).print(table)
     return 0
@@ -337,7 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="any config field, e.g. learner.actor_lr=3e-4 or episode_length=200",
+        help="any config field, e.g. learner.actor_lr=3e-4 or episode_length=200; "
+        "learner.cost_limit (default 25) is on the episode cost, the sum of the per-step "
+        "costs over an episode, like the paper limits in `safehop tasks`",
     )
     p.add_argument("--no-progress", action="store_true")
     _secure_argument(p)

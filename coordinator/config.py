@@ -10,7 +10,7 @@ from pathlib import Path
 from node.config import LearnerConfig
 from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS
-from simulator.tasks import make_task
+from simulator.tasks import TASK_VERSION, make_task
 
 TRANSPORTS = ("zenoh", "inproc")
 ORDERS = ("random", "fixed")
@@ -46,6 +46,7 @@ PRESETS: dict[str, Preset] = {
 @dataclass
 class RunConfig:
     task: str = "manyagent_ant_6x1"
+    task_version: int = TASK_VERSION  # of the tasks' physics, rewards and costs (docs/tasks.md)
     preset: str = "scal-mappo-l"
     kappa: int | None = None  # scal-mappo-l default: 1
     graph: str = "body"
@@ -126,6 +127,12 @@ class RunConfig:
         choose("factor_scope", self.factor_scope, FACTOR_SCOPES)
         choose("transport", self.transport, TRANSPORTS)
         make_task(self.task)  # raises TaskError listing the known tasks
+        if self.task_version != TASK_VERSION:
+            raise ConfigError(
+                f"task_version {self.task_version} is not this safehop's task version "
+                f"{TASK_VERSION} (docs/tasks.md says what changed); delete the task_version "
+                "line to run on the current tasks"
+            )
         if self.kappa is not None and self.kappa < 0:
             raise ConfigError(f"kappa must be >= 0, got {self.kappa}")
         fixed = self.preset_spec.kappa

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coordinator.config import ConfigError, RunConfig, load_config
-from coordinator.rundir import CHECKPOINT_FILE, CONFIG_FILE
+from coordinator.config import ConfigError, RunConfig
+from coordinator.rundir import CHECKPOINT_FILE, CONFIG_FILE, load_run_config
 from node.learner import GaussianActor
 from simulator.env import VecEnv
 from simulator.graph import make_graph
-from simulator.tasks import make_task
+from simulator.tasks import TASK_VERSION, make_task
 
 GL_HELP = (
     "offscreen rendering needs a GL backend: MUJOCO_GL=egl (libegl1 with Mesa, works "
@@ -32,6 +32,7 @@ class Policies:
     cfg: RunConfig
     hoods: list[tuple[int, ...]]
     actors: list[GaussianActor]
+    task_version: int  # the one the policies were trained on
 
 
 def load_policies(run_dir: str | Path) -> Policies:
@@ -40,7 +41,7 @@ def load_policies(run_dir: str | Path) -> Policies:
     run_dir = Path(run_dir)
     if not (run_dir / CONFIG_FILE).is_file():
         raise ConfigError(f"{run_dir} is not a run directory (no {CONFIG_FILE})")
-    cfg = load_config(run_dir / CONFIG_FILE)
+    cfg, task_version = load_run_config(run_dir)
     task = make_task(cfg.task)
     graph = make_graph(task, cfg.graph)
     hoods = graph.neighbourhoods(cfg.resolved_kappa(graph.diameter))
@@ -53,7 +54,7 @@ def load_policies(run_dir: str | Path) -> Policies:
         )
         actor.load_state_dict(states[i]["actor"])
         actors.append(actor.eval())
-    return Policies(cfg, hoods, actors)
+    return Policies(cfg, hoods, actors, task_version)
 
 
 def _learner_states(run_dir: Path, cfg: RunConfig, n: int) -> list[dict]:
@@ -114,6 +115,8 @@ def evaluate(
         "reward": _summary(reward, rng),
         "cost": _summary(cost.mean(axis=1), rng),
         "cost_per_agent": [float(c) for c in cost.mean(axis=0)],
+        "trained_on_task_version": pol.task_version,
+        "evaluated_on_task_version": TASK_VERSION,
         "video": str(video) if video else None,
     }
 
@@ -181,6 +184,11 @@ def format_result(r: dict) -> str:
         line("reward", r["reward"]),
         line("cost", r["cost"]),
     ]
+    if r["trained_on_task_version"] != r["evaluated_on_task_version"]:
+        out.append(
+            f"  note: trained on task version {r['trained_on_task_version']}, evaluated on "
+            f"version {r['evaluated_on_task_version']} (docs/tasks.md says what changed)"
+        )
     if r["video"]:
         out.append(f"  video: {r['video']}")
     return "\n".join(out)

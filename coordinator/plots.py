@@ -5,8 +5,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from coordinator.config import ConfigError, load_config
-from coordinator.rundir import CONFIG_FILE, RunDir, episode_curve, rows_per_episode
+from coordinator.config import ConfigError
+from coordinator.rundir import (
+    CONFIG_FILE,
+    RunDir,
+    episode_curve,
+    load_run_config,
+    rows_per_episode,
+)
 from coordinator.traffic import TRAFFIC_FILE, plot_bytes_vs_kappa, traffic_report
 from simulator.graph import make_graph
 from simulator.tasks import make_task
@@ -18,14 +24,14 @@ LINE_STYLES = ("-", "--", ":", "-.")
 
 def run_setting(run_dir: Path) -> tuple[str, int]:
     """What a run is, without its seed, and its seed."""
-    cfg = load_config(run_dir / CONFIG_FILE)
+    cfg, _ = load_run_config(run_dir)
     task = make_task(cfg.task)
     kappa = cfg.resolved_kappa(make_graph(task, cfg.graph).diameter)
     return f"{cfg.task} {cfg.preset} κ={kappa}", cfg.seed
 
 
 def episode_window(run_dir: Path) -> int:
-    cfg = load_config(run_dir / CONFIG_FILE)
+    cfg, _ = load_run_config(run_dir)
     episode_length = cfg.resolved_episode_length(make_task(cfg.task).episode_length)
     return rows_per_episode(episode_length, cfg.rollout_length)
 

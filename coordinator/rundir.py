@@ -6,11 +6,13 @@ from __future__ import annotations
 import csv
 import math
 import os
+import tomllib
 from pathlib import Path
 
 import torch
 
 from coordinator.config import ConfigError, RunConfig, load_config
+from simulator.tasks import TASK_VERSION
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, CURVES_FILE = (
     "config.toml",
@@ -60,6 +62,19 @@ def rows_per_episode(episode_length: int, rollout_length: int) -> int:
     return max(1, math.ceil(episode_length / rollout_length))
 
 
+def recorded_task_version(run_dir: str | Path) -> int:
+    """The task version a run directory was made with (1 for runs from before versions were
+    recorded)."""
+    data = tomllib.loads((Path(run_dir) / CONFIG_FILE).read_text())
+    return int(data.get("task_version", 1))
+
+
+def load_run_config(run_dir: str | Path) -> tuple[RunConfig, int]:
+    """A finished or old run's config, whatever its task version, and that version."""
+    version = recorded_task_version(run_dir)
+    return load_config(Path(run_dir) / CONFIG_FILE, {"task_version": TASK_VERSION}), version
+
+
 class RunDir:
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -92,6 +107,14 @@ class RunDir:
             raise ConfigError(
                 f"cannot resume {path}: no {CHECKPOINT_FILE} (the run stopped "
                 "before its first iteration finished); start it anew elsewhere"
+            )
+        version = recorded_task_version(path)
+        if version != TASK_VERSION:
+            raise ConfigError(
+                f"cannot resume {path}: it was made with task version {version} and the "
+                f"tasks are now version {TASK_VERSION} (docs/tasks.md says what changed), so "
+                "its physics cannot be continued; `safehop eval` still loads its policies, "
+                "and a new run trains on the current tasks"
             )
         return cls(path), load_config(path / CONFIG_FILE)
 

@@ -14,8 +14,7 @@ import csv
 from collections import defaultdict
 from pathlib import Path
 
-from coordinator.config import load_config
-from coordinator.rundir import CONFIG_FILE
+from coordinator.rundir import load_run_config
 from coordinator.zenoh_runner import TRAFFIC_FILE
 from simulator.graph import make_graph
 from simulator.tasks import make_task
@@ -29,7 +28,7 @@ def traffic_report(run_dir: str | Path) -> dict:
             f"{path} does not exist: only zenoh runs count traffic "
             "(`safehop train --transport zenoh`)"
         )
-    cfg = load_config(run_dir / CONFIG_FILE)
+    cfg, _ = load_run_config(run_dir)
     task = make_task(cfg.task)
     graph = make_graph(task, cfg.graph)
     kappa = cfg.resolved_kappa(graph.diameter)

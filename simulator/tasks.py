@@ -15,6 +15,11 @@ from simulator import models
 from simulator.safety import BombCost, CostModel, Termination, VelocityCost, WallCost
 
 EPISODE_LENGTH = 1000
+# What the tasks' physics, rewards and costs are; a run records the version it was made with.
+# 1: before 2026-12-15 (wall cost past the walls, our own ManyAgent Ant body, every
+#    coordinate perturbed at reset, clipped control cost, a step-count bomb drive);
+# 2: the original Safe MAMuJoCo code point by point (docs/tasks.md).
+TASK_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -64,8 +69,9 @@ class TaskSpec:
     bomb_joint: str | None = None
     bomb_actuator: str | None = None
     episode_length: int = EPISODE_LENGTH
-    # the original baseline scripts' "safety bound", on the episode cost (the sum of the
-    # per-step costs over an episode), the same unit as learner.cost_limit
+    # the original MAPPO-L code's "safety bound" (scripts/train_mujoco.sh sets 0.2 for Ant;
+    # config.py's default, 1, holds for the tasks it has no script for), on the episode cost
+    # (the sum of the per-step costs over an episode), the same unit as learner.cost_limit
     paper_cost_limit: float | None = None
 
     @property
@@ -162,7 +168,8 @@ def _ant(n: int, m: int, velocity: bool) -> TaskSpec:
         termination=Termination("torso", (0.2, 1.0), -0.7, cost_on_termination=not velocity),
         reward=RewardSpec(("torso",), contact_weight=0.5e-3, alive=1.0),
         reset_noise=0.1,
-        paper_cost_limit=0.2,
+        # the velocity tasks are SafePO's, not the paper's: no baseline bound of its own
+        paper_cost_limit=None if velocity else 0.2,
     )
 
 
@@ -193,7 +200,7 @@ def _halfcheetah(n: int, m: int, velocity: bool) -> TaskSpec:
         reset_noise=0.1,
         bomb_joint=None if velocity else "bomb_slide",
         bomb_actuator=None if velocity else "bomb_drive",
-        paper_cost_limit=5.0,
+        paper_cost_limit=None if velocity else 1.0,
     )
 
 
@@ -221,7 +228,7 @@ def _coupled_halfcheetah(n: int, m: int) -> TaskSpec:
         reset_noise=0.1,
         bomb_joint="bomb_slide",
         bomb_actuator="bomb_drive",
-        paper_cost_limit=5.0,
+        paper_cost_limit=1.0,
     )
 
 

@@ -3,6 +3,7 @@ episodes with 95% intervals, an offscreen video where a GL backend exists, and o
 curves of several runs."""
 
 import json
+import shutil
 import sys
 
 import imageio.v3 as iio
@@ -11,10 +12,10 @@ import pytest
 import torch
 
 from coordinator.cli import main
-from coordinator.config import ConfigError
+from coordinator.config import ConfigError, load_config
 from coordinator.evaluate import GL_HELP, _act, evaluate, load_policies
 from coordinator.plots import plot_runs
-from coordinator.runners import start_run
+from coordinator.runners import resume_run, start_run
 from simulator.env import VecEnv
 from tests.test_cluster import cfg
 
@@ -76,3 +77,23 @@ def test_plot_overlays_runs(trained, tmp_path, capsys):
     assert "runs_curves.png" in capsys.readouterr().out
     with pytest.raises(ConfigError, match="not a run directory"):
         plot_runs([tmp_path], tmp_path)
+
+
+def test_run_of_an_older_task_version_evaluates_with_a_note_and_refuses_to_resume(
+    trained, tmp_path, capsys
+):
+    """A run made before task versions were recorded (version 1) still loads for eval, which
+    says so; resuming it would continue other physics, so it is refused naming both versions."""
+    old = tmp_path / "old"
+    shutil.copytree(trained / "k1", old)
+    config = old / "config.toml"
+    assert "task_version = 2" in config.read_text()
+    config.write_text(config.read_text().replace("task_version = 2\n", ""))
+    result = evaluate(old, episodes=2, num_envs=2)
+    assert result["trained_on_task_version"] == 1 and result["evaluated_on_task_version"] == 2
+    assert main(["eval", str(old), "--episodes", "2"]) == 0
+    assert "trained on task version 1, evaluated on version 2" in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="made with task version 1 and the tasks are now "):
+        resume_run(old, 1600)
+    with pytest.raises(ConfigError, match="task_version 1 is not this safehop's task version 2"):
+        load_config(config, {"task_version": 1})
