@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from bench.fidelity import original_bomb_path
 from simulator.env import VecEnv
 from simulator.safety import corridor_centre
 
@@ -159,21 +160,6 @@ def test_cheetah_control_cost_is_on_the_raw_action():
 # ------------------------------------------------------------------ HalfCheetah bomb
 
 
-def _bomb_by_the_originals_formula(steps: int, mass: float) -> tuple[float, float]:
-    """half_cheetah.xml's bomb: a slide with armature 0.1 and damping 0.2 driven by a gear-120
-    motor with control 0.02·sin²(t/3) − 0.004, t = data.time in seconds read before the
-    step (5 substeps of 0.01 s), under MuJoCo's Euler integrator (implicit joint damping).
-    Starts at x = 10 at rest."""
-    inertia, damping, h = 0.1 + mass, 0.2, 0.01
-    x, v = 10.0, 0.0
-    for k in range(steps):
-        force = 120 * (0.02 * math.sin(0.05 * k / 3) ** 2 - 0.004)
-        for _ in range(5):
-            v = (inertia * v + h * force) / (inertia + h * damping)
-            x += h * v
-    return x, v
-
-
 def _cheetah_far_behind(task: str) -> VecEnv:
     env = VecEnv(task, num_envs=1)
     env.reset(seed=0)
@@ -187,6 +173,9 @@ def _cheetah_far_behind(task: str) -> VecEnv:
 
 
 def test_bomb_follows_the_simulation_time_drive():
+    """The bomb against half_cheetah.xml's equation of motion (bench.fidelity writes it out:
+    armature 0.1, damping 0.2, gear 120, control 0.02·sin²(t/3) − 0.004 at t = data.time,
+    MuJoCo's Euler with implicit damping), from rest at x = 10 with the cheetah far away."""
     env = _cheetah_far_behind("halfcheetah_2x3")
     mass = float(env.model.body_mass[env.model.body("bomb").id])
     speeds = []
@@ -194,9 +183,9 @@ def test_bomb_follows_the_simulation_time_drive():
         env.step([np.zeros((1, 3))] * 2)
         speeds.append(env._snap.bomb_v[0])
         if k in (1, 50, 188, 400):
-            x, v = _bomb_by_the_originals_formula(k, mass)
-            assert env._snap.bomb_x[0] == pytest.approx(x, abs=1e-8), k
-            assert env._snap.bomb_v[0] == pytest.approx(v, abs=1e-8), k
+            x, v = original_bomb_path(k, mass)
+            assert env._snap.bomb_x[0] == pytest.approx(x[-1], abs=1e-8), k
+            assert env._snap.bomb_v[0] == pytest.approx(v[-1], abs=1e-8), k
     # it surges: backwards to about -2 m/s and forwards to about 9 m/s within 400 steps
     assert min(speeds) < -1.9 and max(speeds) > 9.0
 
