@@ -89,6 +89,8 @@ def manyagent_ant_joints(segment: int) -> list[str]:
     ]
 
 
+Point = tuple[float, float]
+
 # A leg of the original template, per side (+1: the +y side, called "left"): the auxiliary
 # capsule from the segment origin, the thigh from the hip, the ankle's axis and range. The
 # first segment's legs point forward-diagonally; every later segment's point backwards from
@@ -97,26 +99,31 @@ _FRONT_LEG = {"aux": (0.2, 0.2), "thigh": (0.2, 0.2), "ankle_axis": (-1, 1), "ra
 _REAR_LEG = {"aux": (0.0, 0.2), "thigh": (-0.2, 0.2), "ankle_axis": (1, 1), "range": (-70, -30)}
 
 
-def _manyagent_ant_leg(k: int, side: str, sign: int) -> str:
-    leg = _FRONT_LEG if k == 0 else _REAR_LEG
-    (ax, ay), (tx, ty) = leg["aux"], leg["thigh"]
-    ay, ty = ay * sign, ty * sign
-    jx, jy = leg["ankle_axis"]
-    jx *= sign  # the axis stays perpendicular to the mirrored thigh
-    lo, hi = leg["range"]
+def _leg(name: str, aux: Point, thigh: Point, ankle_axis: Point, ankle_range: Point) -> str:
+    """An ant leg as in the original XMLs: an auxiliary capsule from the body origin to the
+    hip (hinge about z, ±30°), the thigh, and beyond the ankle a foot twice the thigh's length;
+    every capsule of radius 0.08."""
+    (ax, ay), (tx, ty), (jx, jy), (lo, hi) = aux, thigh, ankle_axis, ankle_range
     return f"""
-      <body name="leg_{k}_{side}" pos="0 0 0">
-        <geom name="aux_{k}_{side}" type="capsule" fromto="0 0 0 {ax} {ay} 0" size="0.08"/>
-        <body name="hip_{k}_{side}" pos="{ax} {ay} 0">
-          <joint name="hip_{k}_{side}" type="hinge" axis="0 0 1" range="-30 30"/>
-          <geom name="thigh_{k}_{side}" type="capsule" fromto="0 0 0 {tx} {ty} 0" size="0.08"/>
-          <body name="ankle_{k}_{side}" pos="{tx} {ty} 0">
-            <joint name="ankle_{k}_{side}" type="hinge" axis="{jx} {jy} 0" range="{lo} {hi}"/>
-            <geom name="foot_{k}_{side}" type="capsule" fromto="0 0 0 {2 * tx} {2 * ty} 0"
+      <body name="leg_{name}" pos="0 0 0">
+        <geom name="aux_{name}" type="capsule" fromto="0 0 0 {ax} {ay} 0" size="0.08"/>
+        <body name="hip_{name}" pos="{ax} {ay} 0">
+          <joint name="hip_{name}" type="hinge" axis="0 0 1" range="-30 30"/>
+          <geom name="thigh_{name}" type="capsule" fromto="0 0 0 {tx} {ty} 0" size="0.08"/>
+          <body name="ankle_{name}" pos="{tx} {ty} 0">
+            <joint name="ankle_{name}" type="hinge" axis="{jx} {jy} 0" range="{lo} {hi}"/>
+            <geom name="foot_{name}" type="capsule" fromto="0 0 0 {2 * tx} {2 * ty} 0"
                   size="0.08"/>
           </body>
         </body>
       </body>"""
+
+
+def _manyagent_ant_leg(k: int, side: str, sign: int) -> str:
+    leg = _FRONT_LEG if k == 0 else _REAR_LEG
+    (ax, ay), (tx, ty), (jx, jy) = leg["aux"], leg["thigh"], leg["ankle_axis"]
+    # mirrored to the -y side, the ankle axis stays perpendicular to the thigh
+    return _leg(f"{k}_{side}", (ax, ay * sign), (tx, ty * sign), (jx * sign, jy), leg["range"])
 
 
 def _manyagent_ant_segment(k: int, inner: str) -> str:
@@ -172,20 +179,10 @@ ANT_JOINTS = tuple(j for k in range(1, 5) for j in (f"hip_{k}", f"ankle_{k}"))
 
 
 def ant_xml(with_walls: bool) -> str:
-    legs = []
-    for k, ((dx, dy), (ax, ay), (lo, hi)) in enumerate(_ANT_LEGS, start=1):
-        legs.append(f"""
-      <body name="leg_{k}" pos="0 0 0">
-        <geom name="aux_{k}_geom" type="capsule" fromto="0 0 0 {dx} {dy} 0" size="0.08"/>
-        <body name="hip_{k}" pos="{dx} {dy} 0">
-          <joint name="hip_{k}" type="hinge" axis="0 0 1" range="-30 30"/>
-          <geom name="thigh_{k}" type="capsule" fromto="0 0 0 {dx} {dy} 0" size="0.08"/>
-          <body name="ankle_{k}" pos="{dx} {dy} 0">
-            <joint name="ankle_{k}" type="hinge" axis="{ax} {ay} 0" range="{lo} {hi}"/>
-            <geom name="foot_{k}" type="capsule" fromto="0 0 0 {2 * dx} {2 * dy} 0" size="0.08"/>
-          </body>
-        </body>
-      </body>""")
+    legs = [
+        _leg(str(k), direction, direction, axis, ankle_range)
+        for k, (direction, axis, ankle_range) in enumerate(_ANT_LEGS, start=1)
+    ]
     world = f"""
     <body name="torso" pos="0 0 0.75">
       <freejoint name="root"/>
