@@ -24,22 +24,28 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Preset:
-    """A named baseline: how agents update, whether the Lagrangian is on, and κ
-    (None: the user's κ; "diameter": the graph diameter, i.e. a global view)."""
+    """A named baseline: how agents update (``scheme``: sequential, passing the factor M
+    along the token, or simultaneous), the actor-update rule (``update``, a name in
+    node/update.py), and κ (None: the user's κ; "diameter": the graph diameter, i.e. a
+    global view)."""
 
     scheme: str
-    lagrangian: bool
+    update: str
     kappa: int | str | None
     summary: str
 
+    @property
+    def sequential(self) -> bool:
+        return self.scheme == "sequential"
+
 
 PRESETS: dict[str, Preset] = {
-    "scal-mappo-l": Preset("sequential", True, None, "κ-hop sequential MAPPO-Lagrangian"),
-    "mappo-l": Preset("sequential", True, "diameter", "Scal-MAPPO-L with κ = diameter"),
-    "ippo-l": Preset("sequential", True, 0, "Scal-MAPPO-L with κ = 0"),
-    "happo": Preset("sequential", False, "diameter", "sequential updates, no Lagrangian"),
-    "mappo": Preset("simultaneous", False, "diameter", "simultaneous updates, global view"),
-    "ippo": Preset("simultaneous", False, 0, "simultaneous updates, local view"),
+    "scal-mappo-l": Preset("sequential", "ppo-lag", None, "κ-hop sequential MAPPO-Lagrangian"),
+    "mappo-l": Preset("sequential", "ppo-lag", "diameter", "Scal-MAPPO-L with κ = diameter"),
+    "ippo-l": Preset("sequential", "ppo-lag", 0, "Scal-MAPPO-L with κ = 0"),
+    "happo": Preset("sequential", "ppo", "diameter", "sequential updates, no Lagrangian"),
+    "mappo": Preset("simultaneous", "ppo", "diameter", "simultaneous updates, global view"),
+    "ippo": Preset("simultaneous", "ppo", 0, "simultaneous updates, local view"),
 }
 
 
@@ -111,7 +117,7 @@ class RunConfig:
         return self.episode_length or task_episode_length
 
     def learner_config(self) -> LearnerConfig:
-        return replace(self.learner, lagrangian=self.preset_spec.lagrangian)
+        return replace(self.learner, update=self.preset_spec.update)
 
     # ---------------------------------------------------------------- checks
 
@@ -229,9 +235,17 @@ def config_from_toml(
             raise ConfigError(f"{where} is not valid TOML: {err}") from None
     merged = {k: v for k, v in data.items() if k != "learner"}
     learner = dict(data.get("learner", {}))
+    # run directories from before update rules recorded `lagrangian`, which the preset
+    # always overrode: what ran follows from the preset
+    learner.pop("lagrangian", None)
     for key, value in (overrides or {}).items():
         if value is None:
             continue
+        if key == "learner.lagrangian":
+            raise ConfigError(
+                "learner.lagrangian is gone: the preset chooses the update rule "
+                "(mappo-l and scal-mappo-l are Lagrangian, happo is not)"
+            )
         if key.startswith("learner."):
             learner[key.removeprefix("learner.")] = value
         else:
@@ -239,7 +253,21 @@ def config_from_toml(
     cfg = _apply(cfg, merged, "")
     cfg = replace(cfg, learner=_apply(cfg.learner, learner, "learner."))
     _check_types(cfg)
-    return cfg.validate()
+    return _with_preset_update(cfg, "update" in learner).validate()
+
+
+def _with_preset_update(cfg: RunConfig, given: bool) -> RunConfig:
+    """The config with the update rule its preset runs, so that config.toml records what
+    ran; a different rule given explicitly is an error."""
+    if cfg.preset not in PRESETS:
+        return cfg  # validate() names the unknown preset
+    update = PRESETS[cfg.preset].update
+    if given and cfg.learner.update != update:
+        raise ConfigError(
+            f"preset {cfg.preset} runs update rule {update!r}, not "
+            f"{cfg.learner.update!r}; drop learner.update or choose another preset"
+        )
+    return replace(cfg, learner=replace(cfg.learner, update=update))
 
 
 def _check_types(cfg: RunConfig) -> None:

@@ -83,7 +83,7 @@ def _node(bus: Bus, cfg, args: argparse.Namespace, save_dir: Path | None, positi
         info["state_dims"],
         info["action_dims"][args.agent],
         cfg.resolved_episode_length(task.episode_length),
-        cfg.preset_spec.scheme == "sequential",
+        cfg.preset_spec.sequential,
         save_dir,
         position,
     )

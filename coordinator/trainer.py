@@ -213,7 +213,7 @@ class InprocRunner(BaseRunner):
     def train(self) -> dict:
         order = self.draw_order()
         per_agent: dict[int, dict] = {i: {} for i in range(len(self.learners))}
-        sequential = self.cfg.preset_spec.scheme == "sequential"
+        sequential = self.cfg.preset_spec.sequential
         ratios: dict[int, np.ndarray] = {}
         for i in order:
             factor = self._factor(i, ratios) if sequential else None

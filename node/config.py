@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 LAGRANGE_RULES = ("mappo-l", "pid")
+# the actor-update rules of node/update.py (UPDATE_RULES there), by name
+UPDATE_RULE_NAMES = ("ppo", "ppo-lag")
 
 
 @dataclass
@@ -26,7 +28,7 @@ class LearnerConfig:
     std_y_coef: float = 0.5
     huber_delta: float = 10.0
     value_coef: float = 1.0
-    lagrangian: bool = True
+    update: str = "ppo-lag"  # the actor-update rule; a preset sets it
     lagrange_rule: str = "mappo-l"
     lambda_init: float = 0.78
     lambda_lr: float = 1e-7
@@ -45,6 +47,11 @@ class LearnerConfig:
                 raise ValueError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
+        if self.update not in UPDATE_RULE_NAMES:
+            raise ValueError(
+                f"learner.update {self.update!r} is unknown; "
+                f"choose one of {', '.join(UPDATE_RULE_NAMES)}"
+            )
         if self.lagrange_rule not in LAGRANGE_RULES:
             raise ValueError(
                 f"learner.lagrange_rule {self.lagrange_rule!r} is unknown; "

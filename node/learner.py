@@ -14,14 +14,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from node.algo import (
-    LagrangeMultiplier,
-    RunningNorm,
-    clipped_surrogate,
-    gae,
-    normalize_advantages,
-)
+from node.algo import LagrangeMultiplier, RunningNorm, gae
 from node.config import LearnerConfig
+from node.update import Batch, make_update_rule
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -155,6 +150,7 @@ class Learner:
             cfg.pid_ki,
             cfg.pid_kd,
         )
+        self.update_rule = make_update_rule(cfg)
         self.generator = torch.Generator().manual_seed(seed)
         # actor and critics shuffle with their own generators, so the critic update may run
         # before, after or interleaved with the actor update and give the same numbers
@@ -163,7 +159,7 @@ class Learner:
         self.episode_cost_acc = np.zeros(num_envs)
         self.recent_episode_costs: list[float] = []
         self.buffer = RolloutBuffer(rollout_steps, num_envs, obs_dim, act_dim)
-        self._prepared: dict | None = None
+        self._batch: Batch | None = None
         self._critic_job = None
         self._critic_losses: list[tuple[float, float]] = []
 
@@ -218,8 +214,8 @@ class Learner:
         T, B = d.rewards.shape
         prepared = {}
         for key, net, norm, signal in (
-            ("r", self.critic, self.value_norm, d.rewards),
-            ("c", self.cost_critic, self.cost_norm, d.costs),
+            ("reward", self.critic, self.value_norm, d.rewards),
+            ("cost", self.cost_critic, self.cost_norm, d.costs),
         ):
             values = self._values(net, norm, d.obs.reshape(T * B, -1)).reshape(T, B)
             nxt = np.empty_like(values)
@@ -238,12 +234,16 @@ class Learner:
                 cfg.gae_lambda,
             )
             norm.update(ret)
-            prepared[key] = (adv.reshape(-1), norm.normalize(ret).reshape(-1))
+            prepared[f"{key}_advantage"] = adv.reshape(-1)
+            prepared[f"{key}_return"] = norm.normalize(ret).reshape(-1)
         # copies: the critics may still train on them while the next rollout refills the buffer
-        prepared["obs"] = torch.tensor(d.obs.reshape(T * B, -1))
-        prepared["actions"] = torch.tensor(d.actions.reshape(T * B, -1))
-        prepared["logp"] = torch.tensor(d.logp.reshape(-1))
-        self._prepared = prepared
+        self._batch = Batch(
+            obs=torch.tensor(d.obs.reshape(T * B, -1)),
+            actions=torch.tensor(d.actions.reshape(T * B, -1)),
+            logp=torch.tensor(d.logp.reshape(-1)),
+            episode_cost=self.episode_cost(),
+            **prepared,
+        )
 
     def _minibatches(self, n: int, rng: np.random.Generator):
         per = max(1, n // self.cfg.minibatches)
@@ -257,10 +257,10 @@ class Learner:
     def start_critics(self) -> None:
         """Queue this iteration's critic update; run it with ``critic_step`` (one minibatch
         at a time, e.g. while waiting for messages) or ``finish_critics``."""
-        p = self._prepared
-        ret_r = torch.as_tensor(p["r"][1], dtype=torch.float32)
-        ret_c = torch.as_tensor(p["c"][1], dtype=torch.float32)
-        self._critic_job = self._critic_minibatches(p["obs"], ret_r, ret_c)
+        batch = self._batch
+        ret_r = torch.as_tensor(batch.reward_return, dtype=torch.float32)
+        ret_c = torch.as_tensor(batch.cost_return, dtype=torch.float32)
+        self._critic_job = self._critic_minibatches(batch.obs, ret_r, ret_c)
         self._critic_losses = []
 
     def _critic_minibatches(self, obs_all: torch.Tensor, ret_r: torch.Tensor, ret_c: torch.Tensor):
@@ -309,52 +309,23 @@ class Learner:
         return self.finish_critics()
 
     def update_actor(self, factor: np.ndarray | None) -> tuple[np.ndarray, dict]:
-        """PPO-Lagrangian epochs weighted by the sequential factor M (ones when None).
-        Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's M)."""
-        p, cfg, actor = self._prepared, self.cfg, self.actor
-        n = len(p["logp"])
-        m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
-        adv_r = normalize_advantages(torch.as_tensor(p["r"][0], dtype=torch.float32))
-        adv_c = normalize_advantages(torch.as_tensor(p["c"][0], dtype=torch.float32))
-        j_c = self.episode_cost()
-        params = list(actor.parameters())
-        stats = []
-        for idx in self._minibatches(n, self.np_rng):
-            logp = actor.log_prob(p["obs"][idx], p["actions"][idx])
-            ratio = torch.exp(logp - p["logp"][idx])
-            lam = self.lagrange.value if cfg.lagrangian else 0.0
-            advantage = adv_r[idx] - lam * adv_c[idx]
-            surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
-            entropy = actor.entropy()
-            loss = -surrogate - cfg.entropy_coef * entropy
-            self.actor_opt.zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
-            self.actor_opt.step()
-            if cfg.lagrangian:
-                ratio_cost = float((ratio.detach() * adv_c[idx]).mean())
-                self.lagrange.minibatch_step(j_c, cfg.cost_limit, ratio_cost)
-            kl = (p["logp"][idx] - logp.detach()).mean()
-            stats.append(torch.stack([loss.detach(), entropy.detach(), kl]))
-        if cfg.lagrangian:
-            self.lagrange.iteration_step(j_c, cfg.cost_limit)
-        with torch.no_grad():
-            logp = actor.log_prob(p["obs"], p["actions"])
-            new_ratio = torch.exp(logp - p["logp"]).numpy().astype(np.float64)
-        loss, ent, kl = torch.stack(stats).mean(0).tolist()
-        return new_ratio, {
-            "actor_loss": loss,
-            "entropy": ent,
-            "kl": kl,
-            "lambda": self.lagrange.value,
-            "episode_cost_jc": j_c,
-        }
+        """The actor update of this agent's rule, weighted by the sequential factor M (ones
+        when None). Returns this agent's ratio π_new/π_old on the whole batch (for the next
+        agent's M)."""
+        batch = self._batch
+        minibatches = self._minibatches(len(batch), self.np_rng)
+        ratio, stats = self.update_rule.update(
+            self.actor, self.actor_opt, batch, factor, minibatches, self.lagrange
+        )
+        stats["lambda"] = self.lagrange.value
+        stats["episode_cost_jc"] = batch.episode_cost
+        return ratio, stats
 
     def finish_iteration(self) -> None:
         """Ready for the next rollout (a queued critic update may still be running)."""
         self.buffer.clear()
         self.recent_episode_costs = []
-        self._prepared = None
+        self._batch = None
 
     # ------------------------------------------------------------------ checkpoints
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from coordinator.config import ConfigError, load_config
+from coordinator.config import ConfigError, config_from_toml, load_config
 from coordinator.rundir import TIMING_COLUMNS, RunDir
 from coordinator.runners import resume_run, start_run
 
@@ -183,6 +183,8 @@ def test_kappa_sets_input_sizes(tmp_path):
         ({"task": "ant_9x9"}, "ant has configs"),
         ({"learner.actor_lr": "fast"}, "learner.actor_lr must be a float"),
         ({"learner.lagrange_rule": "magic"}, "lagrange_rule 'magic' is unknown"),
+        ({"learner.lagrangian": False}, "learner.lagrangian is gone: the preset chooses"),
+        ({"preset": "mappo-l", "learner.update": "ppo"}, "preset mappo-l runs update rule"),
         ({"nonsense": 1}, "unknown setting 'nonsense'"),
     ],
 )
@@ -259,3 +261,12 @@ def test_tight_cost_limit_lagrangian_keeps_cost_down(tmp_path):
     assert (lam_free == lam_free[0]).all()  # no Lagrangian: λ never moves
     assert lam_safe[-1] > 5 * lam_safe[0] and lam_safe[-1] > lam_safe[len(lam_safe) // 2]
     assert r["final_cost_with"] < 0.5 * r["final_cost_without"], r
+
+
+def test_config_records_the_update_rule_that_ran_and_old_configs_still_load(tmp_path):
+    happo = small(preset="happo")
+    assert happo.learner.update == "ppo" and 'update = "ppo"' in happo.to_toml()
+    assert small(preset="mappo-l").learner.update == "ppo-lag"
+    # a config.toml from before update rules recorded `lagrangian` (true even for HAPPO)
+    old = happo.to_toml().replace('update = "ppo"', "lagrangian = true")
+    assert config_from_toml(old).learner.update == "ppo"

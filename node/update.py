@@ -1,0 +1,127 @@
+"""Actor-update rules: how one agent turns its batch and the sequential factor M into a new
+policy. PPO-clip is the base; a variant overrides the hooks it changes (the way OmniSafe's
+``PPOLag(PPO)`` does). A new rule is a class here (or in its own module) and one line in
+``UPDATE_RULES``; its name goes in ``node.config.UPDATE_RULE_NAMES``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from node.algo import LagrangeMultiplier, clipped_surrogate, normalize_advantages
+from node.config import UPDATE_RULE_NAMES, LearnerConfig
+
+
+@dataclass
+class Batch:
+    """One agent's training data of one iteration, flattened over the T·B samples."""
+
+    obs: torch.Tensor  # [N, obs_dim] κ-hop inputs
+    actions: torch.Tensor  # [N, act_dim]
+    logp: torch.Tensor  # [N] log π_old(a | s)
+    reward_advantage: np.ndarray  # [N] GAE of the reward (not normalised)
+    reward_return: np.ndarray  # [N] the reward critic's targets (normalised units)
+    cost_advantage: np.ndarray  # [N] GAE of the cost
+    cost_return: np.ndarray  # [N] the cost critic's targets (normalised units)
+    episode_cost: float  # J_c: this agent's mean episode cost in the rollout
+
+    def __len__(self) -> int:
+        return len(self.logp)
+
+
+class PPOClip:
+    """PPO-clip on the reward advantage: maximise E[M · min(r A, clip(r, 1±ε) A)] plus the
+    entropy bonus, epochs of minibatches."""
+
+    name = "ppo"
+
+    def __init__(self, cfg: LearnerConfig):
+        self.cfg = cfg
+
+    # hooks a variant overrides
+    def advantage(
+        self, reward: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+    ) -> torch.Tensor:
+        return reward
+
+    def after_minibatch(
+        self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+    ) -> None:
+        pass
+
+    def after_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
+        pass
+
+    # the update itself
+    def update(
+        self,
+        actor: nn.Module,
+        optimiser: torch.optim.Optimizer,
+        batch: Batch,
+        factor: np.ndarray | None,
+        minibatches: Iterable[torch.Tensor],
+        lagrange: LagrangeMultiplier,
+    ) -> tuple[np.ndarray, dict]:
+        """Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's
+        M) and the update's statistics."""
+        cfg = self.cfg
+        n = len(batch)
+        m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
+        adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
+        adv_c = normalize_advantages(torch.as_tensor(batch.cost_advantage, dtype=torch.float32))
+        params = list(actor.parameters())
+        stats = []
+        for idx in minibatches:
+            logp = actor.log_prob(batch.obs[idx], batch.actions[idx])
+            ratio = torch.exp(logp - batch.logp[idx])
+            advantage = self.advantage(adv_r[idx], adv_c[idx], lagrange)
+            surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
+            entropy = actor.entropy()
+            loss = -surrogate - cfg.entropy_coef * entropy
+            optimiser.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
+            optimiser.step()
+            self.after_minibatch(batch, ratio, adv_c[idx], lagrange)
+            kl = (batch.logp[idx] - logp.detach()).mean()
+            stats.append(torch.stack([loss.detach(), entropy.detach(), kl]))
+        self.after_epochs(batch, lagrange)
+        with torch.no_grad():
+            logp = actor.log_prob(batch.obs, batch.actions)
+            new_ratio = torch.exp(logp - batch.logp).numpy().astype(np.float64)
+        loss, ent, kl = torch.stack(stats).mean(0).tolist()
+        return new_ratio, {"actor_loss": loss, "entropy": ent, "kl": kl}
+
+
+class PPOLagrangian(PPOClip):
+    """PPO-clip on the Lagrangian advantage A − λ·A_c, with λ moved by its rule
+    (``learner.lagrange_rule``) after each minibatch and after the epochs."""
+
+    name = "ppo-lag"
+
+    def advantage(
+        self, reward: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+    ) -> torch.Tensor:
+        return reward - lagrange.value * cost
+
+    def after_minibatch(
+        self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+    ) -> None:
+        ratio_cost = float((ratio.detach() * cost).mean())
+        lagrange.minibatch_step(batch.episode_cost, self.cfg.cost_limit, ratio_cost)
+
+    def after_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
+        lagrange.iteration_step(batch.episode_cost, self.cfg.cost_limit)
+
+
+UPDATE_RULES: dict[str, type[PPOClip]] = {rule.name: rule for rule in (PPOClip, PPOLagrangian)}
+assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES, "node.config.UPDATE_RULE_NAMES is out of date"
+
+
+def make_update_rule(cfg: LearnerConfig) -> PPOClip:
+    return UPDATE_RULES[cfg.update](cfg)

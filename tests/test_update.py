@@ -1,0 +1,75 @@
+"""The actor-update seam: a rule is PPO-clip plus the hooks it overrides."""
+
+import numpy as np
+import pytest
+import torch
+
+from node.algo import LagrangeMultiplier
+from node.config import UPDATE_RULE_NAMES, LearnerConfig
+from node.learner import GaussianActor
+from node.update import UPDATE_RULES, Batch, PPOClip, PPOLagrangian, make_update_rule
+
+N, OBS, ACT = 64, 5, 2
+
+
+def _batch(seed: int = 0, episode_cost: float = 40.0) -> Batch:
+    g = np.random.default_rng(seed)
+    return Batch(
+        obs=torch.tensor(g.standard_normal((N, OBS)), dtype=torch.float32),
+        actions=torch.tensor(g.standard_normal((N, ACT)), dtype=torch.float32),
+        logp=torch.tensor(g.standard_normal(N) - 2.0, dtype=torch.float32),
+        reward_advantage=g.standard_normal(N),
+        reward_return=g.standard_normal(N),
+        cost_advantage=g.standard_normal(N),
+        cost_return=g.standard_normal(N),
+        episode_cost=episode_cost,
+    )
+
+
+def _run(rule, lagrange: LagrangeMultiplier, factor=None) -> tuple[np.ndarray, dict, list]:
+    cfg = rule.cfg
+    torch.manual_seed(0)
+    actor = GaussianActor(OBS, ACT, cfg)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    rng = np.random.default_rng(1)
+    minibatches = [torch.from_numpy(rng.permutation(N)[:16]) for _ in range(8)]
+    ratio, stats = rule.update(actor, opt, _batch(), factor, minibatches, lagrange)
+    return ratio, stats, [p.detach().clone() for p in actor.parameters()]
+
+
+def test_registry_names_every_rule_once():
+    assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES == ("ppo", "ppo-lag")
+    assert isinstance(make_update_rule(LearnerConfig(update="ppo-lag")), PPOLagrangian)
+    assert type(make_update_rule(LearnerConfig(update="ppo"))) is PPOClip
+    with pytest.raises(ValueError, match="learner.update 'trpo' is unknown"):
+        LearnerConfig(update="trpo").validate()
+
+
+def test_lagrangian_rule_with_lambda_held_at_zero_is_ppo():
+    cfg = LearnerConfig(lambda_lr=0.0)
+    ppo = _run(PPOClip(cfg), LagrangeMultiplier(value=0.0, lr=0.0))
+    lag = _run(PPOLagrangian(cfg), LagrangeMultiplier(value=0.0, lr=0.0))
+    np.testing.assert_array_equal(ppo[0], lag[0])
+    for a, b in zip(ppo[2], lag[2]):
+        assert torch.equal(a, b)
+
+
+def test_lagrangian_rule_moves_lambda_and_changes_the_step():
+    cfg = LearnerConfig(lambda_lr=0.5)
+    lagrange = LagrangeMultiplier(value=1.0, lr=0.5)
+    _, _, lag_params = _run(PPOLagrangian(cfg), lagrange)
+    # J_c = 40 over the limit of 25: λ rises from 1.0 (8 minibatch steps)
+    assert lagrange.value > 1.0
+    _, _, ppo_params = _run(PPOClip(cfg), LagrangeMultiplier(value=1.0, lr=0.5))
+    assert any(not torch.equal(a, b) for a, b in zip(lag_params, ppo_params))
+
+
+def test_factor_weights_the_surrogate():
+    cfg = LearnerConfig()
+    ones = _run(PPOClip(cfg), LagrangeMultiplier(), factor=np.ones(N))
+    none = _run(PPOClip(cfg), LagrangeMultiplier(), factor=None)
+    np.testing.assert_array_equal(ones[0], none[0])
+    # M = 0 on half the samples takes them out of the objective: a different step
+    half = _run(PPOClip(cfg), LagrangeMultiplier(), factor=np.repeat([0.0, 1.0], N // 2))
+    assert not np.array_equal(half[0], none[0])
+    assert set(none[1]) == {"actor_loss", "entropy", "kl"}
