@@ -29,8 +29,6 @@ from coordinator.plots import plot_runs
 from coordinator.rundir import RunDir, episode_mean
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import traffic_report
-from simulator.graph import make_graph
-from simulator.tasks import make_task
 
 # the paper's PPO settings (coordinator defaults) with a shorter rollout, so that a small
 # budget still holds a dozen updates
@@ -95,12 +93,11 @@ def behaviour(exp: Experiment) -> str:
     preset fixes (update scheme, Lagrangian, κ). Two experiments with the same behaviour
     are one run under two names, e.g. MAPPO-L and Scal-MAPPO-L at κ = diameter."""
     cfg = load_config(None, overrides(exp, steps=PER_ITERATION))
-    graph = make_graph(make_task(cfg.task), cfg.graph)
     fields = asdict(cfg)
     for name in ("preset", "kappa", "steps", "endpoint"):
         fields.pop(name)
     fields["scheme"] = cfg.preset_spec.scheme
-    fields["kappa"] = cfg.resolved_kappa(graph.diameter)
+    fields["kappa"] = cfg.topology().kappa
     fields["learner"] = asdict(cfg.learner_config())
     return json.dumps(fields, sort_keys=True)
 

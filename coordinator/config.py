@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from node.config import LearnerConfig
+from simulator.catalog import Topology, make_topology
 from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS
 from simulator.tasks import TASK_VERSION, make_task
@@ -111,6 +112,11 @@ class RunConfig:
         if preset is not None:
             return int(preset)
         return 1 if self.kappa is None else self.kappa
+
+    def topology(self) -> Topology:
+        """The run's task, graph, κ (the preset's or the user's) and neighbourhoods."""
+        diameter = make_topology(self.task, self.graph, None).kappa
+        return make_topology(self.task, self.graph, self.resolved_kappa(diameter))
 
     def resolved_episode_length(self, task_episode_length: int) -> int:
         """The configured episode length, or the task's own where none is set."""

@@ -14,9 +14,9 @@ import torch
 from coordinator.config import ConfigError, RunConfig
 from coordinator.rundir import CHECKPOINT_FILE, CONFIG_FILE, load_run_config
 from node.learner import GaussianActor
+from simulator.catalog import Topology
 from simulator.env import VecEnv
-from simulator.graph import make_graph
-from simulator.tasks import TASK_VERSION, make_task
+from simulator.tasks import TASK_VERSION
 
 GL_HELP = (
     "offscreen rendering needs a GL backend: MUJOCO_GL=egl (libegl1 with Mesa, works "
@@ -30,9 +30,13 @@ CAMERA_DISTANCE = 6.0
 @dataclass
 class Policies:
     cfg: RunConfig
-    hoods: list[tuple[int, ...]]
+    topology: Topology
     actors: list[GaussianActor]
     task_version: int  # the one the policies were trained on
+
+    @property
+    def hoods(self) -> tuple[tuple[int, ...], ...]:
+        return self.topology.neighbourhoods
 
 
 def load_policies(run_dir: str | Path) -> Policies:
@@ -42,19 +46,14 @@ def load_policies(run_dir: str | Path) -> Policies:
     if not (run_dir / CONFIG_FILE).is_file():
         raise ConfigError(f"{run_dir} is not a run directory (no {CONFIG_FILE})")
     cfg, task_version = load_run_config(run_dir)
-    task = make_task(cfg.task)
-    graph = make_graph(task, cfg.graph)
-    hoods = graph.neighbourhoods(cfg.resolved_kappa(graph.diameter))
-    states = _learner_states(run_dir, cfg, task.n_agents)
-    env = VecEnv(task, num_envs=1)
+    topology = cfg.topology()
+    states = _learner_states(run_dir, cfg, topology.task.n_agents)
     actors = []
-    for i, hood in enumerate(hoods):
-        actor = GaussianActor(
-            sum(env.state_dims[j] for j in hood), env.action_dims[i], cfg.learner_config()
-        )
-        actor.load_state_dict(states[i]["actor"])
+    for i, state in enumerate(states):
+        actor = GaussianActor(topology.input_dim(i), topology.action_dims[i], cfg.learner_config())
+        actor.load_state_dict(state["actor"])
         actors.append(actor.eval())
-    return Policies(cfg, hoods, actors, task_version)
+    return Policies(cfg, topology, actors, task_version)
 
 
 def _learner_states(run_dir: Path, cfg: RunConfig, n: int) -> list[dict]:
@@ -124,8 +123,8 @@ def evaluate(
 @torch.inference_mode()
 def _act(pol: Policies, states: list[np.ndarray], stochastic: bool, gen) -> list[np.ndarray]:
     actions = []
-    for actor, hood in zip(pol.actors, pol.hoods):
-        x = torch.from_numpy(np.concatenate([states[j] for j in hood], axis=1))
+    for i, actor in enumerate(pol.actors):
+        x = torch.from_numpy(pol.topology.inputs(states, i))
         mean = actor.mean(x)
         if stochastic:
             mean = mean + torch.exp(actor.log_std()) * torch.randn(mean.shape, generator=gen)

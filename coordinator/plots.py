@@ -14,7 +14,6 @@ from coordinator.rundir import (
     rows_per_episode,
 )
 from coordinator.traffic import TRAFFIC_FILE, plot_bytes_vs_kappa, traffic_report
-from simulator.graph import make_graph
 from simulator.tasks import make_task
 
 CURVES = "runs_curves.png"
@@ -25,9 +24,7 @@ LINE_STYLES = ("-", "--", ":", "-.")
 def run_setting(run_dir: Path) -> tuple[str, int]:
     """What a run is, without its seed, and its seed."""
     cfg, _ = load_run_config(run_dir)
-    task = make_task(cfg.task)
-    kappa = cfg.resolved_kappa(make_graph(task, cfg.graph).diameter)
-    return f"{cfg.task} {cfg.preset} κ={kappa}", cfg.seed
+    return f"{cfg.task} {cfg.preset} κ={cfg.topology().kappa}", cfg.seed
 
 
 def episode_window(run_dir: Path) -> int:

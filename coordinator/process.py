@@ -15,8 +15,6 @@ from bus.session import Bus, endpoint_of
 from coordinator.cluster import die_with_parent
 from coordinator.config import config_from_toml
 from deploy.security import load_fragment
-from simulator.catalog import task_info
-from simulator.graph import make_graph
 from simulator.tasks import make_task
 
 CONFIG_FETCH_TIMEOUT_S = 60.0
@@ -72,18 +70,4 @@ def _node(bus: Bus, cfg, args: argparse.Namespace, save_dir: Path | None, positi
     task = make_task(cfg.task)
     if not 0 <= args.agent < task.n_agents:
         raise ValueError(f"--agent {args.agent}: {task.name} has agents 0..{task.n_agents - 1}")
-    graph = make_graph(task, cfg.graph)
-    hood = graph.neighbourhood(args.agent, cfg.resolved_kappa(graph.diameter))
-    info = task_info(task.name)
-    run_node(
-        bus,
-        args.agent,
-        cfg,
-        hood,
-        info["state_dims"],
-        info["action_dims"][args.agent],
-        cfg.resolved_episode_length(task.episode_length),
-        cfg.preset_spec.sequential,
-        save_dir,
-        position,
-    )
+    run_node(bus, args.agent, cfg, cfg.topology(), save_dir, position)

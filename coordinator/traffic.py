@@ -16,8 +16,6 @@ from pathlib import Path
 
 from coordinator.rundir import load_run_config
 from coordinator.zenoh_runner import TRAFFIC_FILE
-from simulator.graph import make_graph
-from simulator.tasks import make_task
 
 
 def traffic_report(run_dir: str | Path) -> dict:
@@ -29,9 +27,8 @@ def traffic_report(run_dir: str | Path) -> dict:
             "(`safehop train --transport zenoh`)"
         )
     cfg, _ = load_run_config(run_dir)
-    task = make_task(cfg.task)
-    graph = make_graph(task, cfg.graph)
-    kappa = cfg.resolved_kappa(graph.diameter)
+    topology = cfg.topology()
+    task, kappa = topology.task, topology.kappa
     with path.open() as f:
         rows = list(csv.DictReader(f))
     iterations = max(int(r["iteration"]) for r in rows)
@@ -49,7 +46,7 @@ def traffic_report(run_dir: str | Path) -> dict:
     agents = []
     for i in range(task.n_agents):
         proc = f"node_{i}"
-        hood = graph.neighbourhood(i, kappa)
+        hood = topology.neighbourhoods[i]
 
         def get(direction: str, kind: str, proc: str = proc) -> list[int]:
             return totals.get((proc, direction, kind), [0, 0])

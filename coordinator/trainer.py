@@ -13,10 +13,8 @@ from tqdm import tqdm
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir, rows_per_episode
 from node.algo import compound_factor
-from node.learner import Learner
+from node.learner import make_learner
 from simulator.env import group_slices, make_groups
-from simulator.graph import make_graph
-from simulator.tasks import make_task
 
 
 class BaseRunner:
@@ -24,10 +22,9 @@ class BaseRunner:
 
     def __init__(self, cfg: RunConfig, run_dir: RunDir):
         self.cfg, self.run_dir = cfg, run_dir
-        self.task = make_task(cfg.task)
-        self.graph = make_graph(self.task, cfg.graph)
-        self.kappa = cfg.resolved_kappa(self.graph.diameter)
-        self.neighbourhoods = self.graph.neighbourhoods(self.kappa)
+        self.topology = cfg.topology()
+        self.task, self.kappa = self.topology.task, self.topology.kappa
+        self.neighbourhoods = self.topology.neighbourhoods
         self.iteration = 0
         self.order_rng = np.random.default_rng(cfg.seed)
 
@@ -157,26 +154,11 @@ class InprocRunner(BaseRunner):
             self.task, cfg.num_envs, cfg.env_groups, cfg.cost_mode, cfg.episode_length
         )
         self.slices = group_slices(cfg.num_envs, cfg.env_groups)
-        env = self.envs[0]
-        dims = env.state_dims
-        lcfg = cfg.learner_config()
-        self.learners = [
-            Learner(
-                i,
-                sum(dims[j] for j in hood),
-                env.action_dims[i],
-                lcfg,
-                seed=cfg.seed * 10_000 + i,
-                rollout_steps=cfg.rollout_length,
-                num_envs=cfg.num_envs,
-                episode_length=env.episode_length,
-            )
-            for i, hood in enumerate(self.neighbourhoods)
-        ]
+        self.learners = [make_learner(cfg, self.topology, i) for i in range(self.task.n_agents)]
         self.states = [e.reset(cfg.seed) for e in self.envs]
 
     def _inputs(self, states: list[np.ndarray]) -> list[np.ndarray]:
-        return [np.concatenate([states[j] for j in hood], axis=1) for hood in self.neighbourhoods]
+        return [self.topology.inputs(states, i) for i in range(self.task.n_agents)]
 
     def collect(self) -> dict:
         returns, costs = [], [[] for _ in self.learners]

@@ -113,6 +113,21 @@ class RolloutBuffer:
         self.rows[:] = 0
 
 
+def make_learner(run, topology, agent: int) -> Learner:
+    """Agent ``agent``'s learner for a run (a ``RunConfig``) on its ``Topology``: the one
+    place the per-agent seed is derived, so every transport starts from the same numbers."""
+    return Learner(
+        agent,
+        topology.input_dim(agent),
+        topology.action_dims[agent],
+        run.learner_config(),
+        seed=run.seed * 10_000 + agent,
+        rollout_steps=run.rollout_length,
+        num_envs=run.num_envs,
+        episode_length=run.resolved_episode_length(topology.task.episode_length),
+    )
+
+
 class Learner:
     def __init__(
         self,

@@ -35,7 +35,7 @@ from bus.schema import columns_problem, group_problem, token_check
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb
 from node.algo import compound_factor
-from node.learner import Learner
+from node.learner import Learner, make_learner
 from simulator.env import group_slices
 
 
@@ -43,17 +43,15 @@ def run_node(
     bus: Bus,
     agent: int,
     cfg,
-    hood: tuple[int, ...],
-    state_dims: list[int],
-    action_dim: int,
-    episode_length: int,
-    sequential: bool,
+    topology,
     save_dir: Path | None = None,
     position: Position = START,
 ) -> None:
-    """Run agent ``agent`` from ``position`` to the end; on a rewind, reload the state of
-    the iteration it names and run again from there."""
+    """Run agent ``agent`` of the run ``cfg`` (a RunConfig) on its ``topology`` (a
+    simulator.catalog.Topology) from ``position`` to the end; on a rewind, reload the state
+    of the iteration it names and run again from there."""
     torch.set_num_threads(cfg.torch_threads)
+    hood, state_dims = topology.neighbourhoods[agent], topology.state_dims
     sizes = [c.stop - c.start for c in group_slices(cfg.num_envs, cfg.env_groups)]
     last_seq = cfg.iterations * cfg.rollout_length
     for j in hood:
@@ -65,22 +63,12 @@ def run_node(
     bus.subscribe(bus.keys.ctl("stop"))
     bus.subscribe(bus.keys.ctl("rewind"))
     bus.declare_alive("node", agent)
-    obs_dim = sum(state_dims[j] for j in hood)
     while True:
-        learner = Learner(
-            agent,
-            obs_dim,
-            action_dim,
-            cfg.learner_config(),
-            seed=cfg.seed * 10_000 + agent,
-            rollout_steps=cfg.rollout_length,
-            num_envs=cfg.num_envs,
-            episode_length=episode_length,
-        )
+        learner = make_learner(cfg, topology, agent)
         if position.iteration > 0:
             learner.load_state_dict(_load(save_dir, agent, position.iteration))
         bus.epoch = position.epoch
-        node = _Node(bus, learner, cfg, hood, sequential, save_dir, position.iteration)
+        node = _Node(bus, learner, cfg, topology, save_dir, position.iteration)
         if position.epoch > 0:
             bus.put(bus.keys.report(agent), ready(position))
         try:
@@ -118,15 +106,13 @@ def _state_check(sizes: list[int], last_seq: int, dim: int):
 
 
 class _Node:
-    def __init__(
-        self, bus: Bus, learner: Learner, cfg, hood, sequential: bool, save_dir, first: int
-    ):
-        self.bus, self.learner, self.cfg = bus, learner, cfg
+    def __init__(self, bus: Bus, learner: Learner, cfg, topology, save_dir, first: int):
+        self.bus, self.learner, self.cfg, self.topology = bus, learner, cfg, topology
         self.first = first  # the iteration it starts after (its state is loaded)
-        self.agent, self.hood = learner.agent, hood
-        self.sequential, self.save_dir = sequential, save_dir
+        self.agent, self.hood = learner.agent, topology.neighbourhoods[learner.agent]
+        self.sequential, self.save_dir = cfg.preset_spec.sequential, save_dir
         self.slices = group_slices(cfg.num_envs, cfg.env_groups)
-        self.inbox = _Inbox(bus, hood, idle=self._background)
+        self.inbox = _Inbox(bus, self.hood, idle=self._background)
         self.unreported: dict | None = None  # the iteration whose critics still train
 
     def run(self) -> None:
@@ -142,7 +128,7 @@ class _Node:
             wait = cfg.train_timeout_s if seq % T == 0 else 2 * cfg.step_timeout_s
             for g, copies in enumerate(self.slices):
                 msgs = self.inbox.states(seq, g, wait)
-                inputs[g] = np.concatenate([msgs[j]["state"] for j in self.hood], axis=1)
+                inputs[g] = self._inputs(msgs, "state")
                 if prev[g] is not None:
                     self._record(prev[g], msgs, inputs[g], copies)
                 if not boundary and seq < total:
@@ -153,6 +139,9 @@ class _Node:
                     prev = [self._act(seq, g, x) for g, x in enumerate(inputs)]
         self._finish_report()
         self.inbox.wait_stop(cfg.train_timeout_s)
+
+    def _inputs(self, msgs: dict, field: str) -> np.ndarray:
+        return self.topology.inputs({j: msgs[j][field] for j in self.hood}, self.agent)
 
     def _act(self, seq: int, group: int, inputs: np.ndarray) -> tuple:
         action, logp = self.learner.act(inputs)
@@ -166,9 +155,7 @@ class _Node:
     def _record(self, prev: tuple, msgs: dict, inputs: np.ndarray, copies: slice) -> None:
         own = msgs[self.agent]
         done = own["done"]
-        finals = (
-            np.concatenate([msgs[j]["final"] for j in self.hood], axis=1) if done.any() else inputs
-        )
+        finals = self._inputs(msgs, "final") if done.any() else inputs
         self.learner.record(
             *prev, own["reward"], own["cost"], own["terminated"], done, finals, copies
         )

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from functools import cache
 
+import numpy as np
+
 from simulator.env import VecEnv
-from simulator.graph import make_graph
-from simulator.tasks import make_task, task_names
+from simulator.graph import AgentGraph, make_graph
+from simulator.tasks import TaskSpec, make_task, task_names
 
 
 @cache
@@ -29,6 +33,44 @@ def task_info(name: str) -> dict:
         "diameter": make_graph(task).diameter,
         "paper_cost_limit": task.paper_cost_limit,
     }
+
+
+@dataclass(frozen=True)
+class Topology:
+    """Who sees whom in a run: the task, its agent graph, κ, every N_i^κ, and the dims of
+    the states, actions and κ-hop inputs. The trainer, the node and simulator processes,
+    eval, traffic and plots all take it from here."""
+
+    task: TaskSpec
+    graph: AgentGraph
+    kappa: int
+    neighbourhoods: tuple[tuple[int, ...], ...]
+    state_dims: tuple[int, ...]
+    action_dims: tuple[int, ...]
+
+    def input_dim(self, agent: int) -> int:
+        return sum(self.state_dims[j] for j in self.neighbourhoods[agent])
+
+    def inputs(self, states: Sequence[np.ndarray] | Mapping[int, np.ndarray], agent: int):
+        """Agent ``agent``'s κ-hop input: s_j for j in N_i^κ concatenated in ascending agent
+        order, per copy (``states[j]`` is [B, d_j])."""
+        return np.concatenate([states[j] for j in self.neighbourhoods[agent]], axis=1)
+
+
+def make_topology(task_name: str, graph_kind: str, kappa: int | None) -> Topology:
+    """``kappa`` None: the graph diameter (a global view)."""
+    task = make_task(task_name)
+    graph = make_graph(task, graph_kind)
+    kappa = graph.diameter if kappa is None else kappa
+    info = task_info(task_name)
+    return Topology(
+        task,
+        graph,
+        kappa,
+        tuple(graph.neighbourhoods(kappa)),
+        tuple(info["state_dims"]),
+        tuple(info["action_dims"]),
+    )
 
 
 def all_task_info() -> list[dict]:
