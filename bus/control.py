@@ -1,4 +1,4 @@
-"""The recovery protocol (DESIGN.md, crash recovery), shared by every role.
+"""The recovery protocol (docs/design.md, crash recovery), shared by every role.
 
 The coordinator keeps a *position*: the recovery epoch and the last iteration whose
 checkpoint is complete. When a process dies it raises the epoch and announces

@@ -1,4 +1,4 @@
-"""The key space, the one place key strings are made (DESIGN.md):
+"""The key space, the one place key strings are made (docs/design.md):
 ``safehop/<run>/{state,action,token,report}/<i>``, ``.../ctl/<name>``,
 liveliness ``safehop/<run>/alive/<role>/<id>``."""
 

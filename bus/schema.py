@@ -1,4 +1,4 @@
-"""Message schemas: the fields of every message kind, in one place (DESIGN.md).
+"""Message schemas: the fields of every message kind, in one place (docs/design.md).
 
 The two kinds sent every control step, ``state`` and ``action``, travel as msgpack arrays
 in the field order given here (no key names on the wire: with groups of 8 copies a state

@@ -12,7 +12,7 @@ UPDATE_RULE_NAMES = ("ppo", "ppo-lag")
 
 @dataclass
 class LearnerConfig:
-    """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (ALGORITHM.md)."""
+    """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (docs/algorithm.md)."""
 
     actor_lr: float = 9e-5
     critic_lr: float = 5e-3
