@@ -106,15 +106,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 "num_envs",
                 "rollout_length",
                 "secure",
+                "transport",
             )
             if getattr(args, k) is not None
         ] + (["--set"] if args.set else [])
         if given:
             raise ConfigError(
                 f"--resume continues a run with its saved config; drop "
-                f"{', '.join(given)} (only --steps may change)"
+                f"{', '.join(given)} (only --steps and --endpoint may change)"
             )
-        runner = resume_run(args.resume, args.steps)
+        runner = resume_run(args.resume, args.steps, args.endpoint)
     else:
         overrides = {
             "task": args.task,

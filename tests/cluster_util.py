@@ -1,11 +1,17 @@
-"""Helpers for tests that run real process clusters on loopback."""
+"""Helpers shared by the tests that run real process clusters on loopback: the small run
+they train, its CLI form, and process bookkeeping."""
 
 import contextlib
 import os
 import signal
+import sys
 from pathlib import Path
 
-from coordinator.cluster import free_endpoint  # noqa: F401 (re-exported for the tests)
+import pytest
+
+from coordinator.cluster import free_endpoint
+from coordinator.config import load_config
+from coordinator.rundir import TIMING_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,3 +40,45 @@ def kill_all(pids: list[int]) -> None:
     for pid in pids:
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
+
+
+def cfg(transport, **over):
+    base = {
+        "transport": transport,
+        "task": "halfcheetah_2x3",
+        "num_envs": 4,
+        "rollout_length": 200,
+        "episode_length": 200,
+        "steps": 1600,
+        "learner.minibatches": 4,
+        "endpoint": free_endpoint(),
+        "startup_timeout_s": 90.0,
+        "env_groups": 2,  # the pipelined path: groups in flight
+    }
+    base.update(over)
+    return load_config(None, base)
+
+
+# cfg()'s settings as `--set KEY=VALUE` values, for runs started from the command line
+CLI_SETTINGS = {
+    "task": '"halfcheetah_2x3"',
+    "num_envs": 4,
+    "rollout_length": 200,
+    "episode_length": 200,
+    "learner.minibatches": 4,
+    "env_groups": 2,
+    "startup_timeout_s": 120,
+}
+
+
+def cli_sets(settings: dict) -> list[str]:
+    return [x for k, v in settings.items() for x in ("--set", f"{k}={v}")]
+
+
+def deterministic(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def skip_loudly(reason: str):
+    print(f"SKIPPED: {reason}", file=sys.stderr)
+    pytest.skip(reason)

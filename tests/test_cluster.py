@@ -13,52 +13,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from coordinator.config import load_config
-from coordinator.rundir import TIMING_COLUMNS, RunDir
+from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from coordinator.traffic import traffic_report
 from simulator.graph import make_graph
 from simulator.tasks import make_task
-from tests.cluster_util import ROOT, free_endpoint, kill_all, processes_of_run
+from tests.cluster_util import ROOT, cfg, deterministic, free_endpoint, kill_all, processes_of_run
 
 CLI = [sys.executable, "-m", "coordinator.cli"]
-
-
-def cfg(transport, **over):
-    base = {
-        "transport": transport,
-        "task": "halfcheetah_2x3",
-        "num_envs": 4,
-        "rollout_length": 200,
-        "episode_length": 200,
-        "steps": 1600,
-        "learner.minibatches": 4,
-        "endpoint": free_endpoint(),
-        "startup_timeout_s": 90.0,
-        "env_groups": 2,  # the pipelined path: groups in flight
-    }
-    base.update(over)
-    return load_config(None, base)
-
-
-# cfg()'s settings as `--set KEY=VALUE` values, for runs started from the command line
-CLI_SETTINGS = {
-    "task": '"halfcheetah_2x3"',
-    "num_envs": 4,
-    "rollout_length": 200,
-    "episode_length": 200,
-    "learner.minibatches": 4,
-    "env_groups": 2,
-    "startup_timeout_s": 120,
-}
-
-
-def cli_sets(settings: dict) -> list[str]:
-    return [x for k, v in settings.items() for x in ("--set", f"{k}={v}")]
-
-
-def deterministic(rows):
-    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
 
 
 def test_zenoh_cluster_equals_inproc_bitwise(tmp_path):

@@ -20,9 +20,7 @@ from coordinator.config import load_config
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from deploy import netns
-from tests.cluster_util import ROOT
-from tests.test_cluster import CLI_SETTINGS, cfg, deterministic
-from tests.test_netns import skip_loudly
+from tests.cluster_util import CLI_SETTINGS, ROOT, cfg, deterministic, skip_loudly
 
 HOSTS = """
 run = "{run}"
@@ -116,6 +114,7 @@ def test_hosts_file_errors_name_the_problem(tmp_path, capsys):
     assert "[hosts] table" in capsys.readouterr().err
 
 
+@pytest.mark.cluster
 def test_a_cluster_over_namespaces_runs_from_the_generated_configs(tmp_path):
     reason = netns.unavailable()
     if reason:

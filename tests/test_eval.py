@@ -17,7 +17,7 @@ from coordinator.evaluate import GL_HELP, _act, evaluate, load_policies
 from coordinator.plots import plot_runs
 from coordinator.runners import resume_run, start_run
 from simulator.env import VecEnv
-from tests.test_cluster import cfg
+from tests.cluster_util import cfg
 
 
 @pytest.fixture(scope="module")

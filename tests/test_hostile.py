@@ -15,7 +15,7 @@ from bus.schema import Header, unwrap, wrap
 from bus.session import RawSession
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
-from tests.test_cluster import cfg, deterministic
+from tests.cluster_util import cfg, deterministic
 
 TASK, KAPPA = "manyagent_ant_3x2", 1
 FUZZ_MESSAGES = 10_500

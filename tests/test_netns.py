@@ -12,15 +12,9 @@ import pytest
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from deploy import netns
-from tests.cluster_util import ROOT
-from tests.test_cluster import CLI_SETTINGS, cfg, cli_sets, deterministic
+from tests.cluster_util import CLI_SETTINGS, ROOT, cfg, cli_sets, deterministic, skip_loudly
 
 N_AGENTS = 2  # halfcheetah_2x3
-
-
-def skip_loudly(reason: str):
-    print(f"SKIPPED: {reason}", file=sys.stderr)
-    pytest.skip(reason)
 
 
 @pytest.fixture

@@ -16,8 +16,7 @@ import torch
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import traffic_report
-from tests.cluster_util import ROOT, free_endpoint
-from tests.test_cluster import CLI_SETTINGS, cfg, cli_sets, deterministic
+from tests.cluster_util import CLI_SETTINGS, ROOT, cfg, cli_sets, deterministic, free_endpoint
 
 OVER = {"rollout_length": 200, "steps": 3200}  # 4 iterations of 4 copies x 200 steps
 

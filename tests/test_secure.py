@@ -17,8 +17,7 @@ from coordinator.runners import start_run
 from deploy import security
 from simulator.graph import make_graph
 from simulator.tasks import make_task
-from tests.cluster_util import ROOT, free_endpoint
-from tests.test_cluster import CLI_SETTINGS, cfg, cli_sets, deterministic
+from tests.cluster_util import CLI_SETTINGS, ROOT, cfg, cli_sets, deterministic, free_endpoint
 
 KEYS = KeySpace("secured")
 

@@ -270,3 +270,19 @@ def test_config_records_the_update_rule_that_ran_and_old_configs_still_load(tmp_
     # a config.toml from before update rules recorded `lagrangian` (true even for HAPPO)
     old = happo.to_toml().replace('update = "ppo"', "lagrangian = true")
     assert config_from_toml(old).learner.update == "ppo"
+
+
+def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path):
+    run = tmp_path / "run"
+    start_run(small(steps=800), run).run(progress=False)
+    out = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "train", "--resume", str(run)]
+        + ["--transport", "zenoh"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "drop --transport" in out.stderr
+    assert "only --steps and --endpoint may change" in out.stderr
+    resumed = resume_run(run, 1600, endpoint="tcp/127.0.0.1:7999")
+    assert resumed.cfg.endpoint == "tcp/127.0.0.1:7999" and resumed.cfg.steps == 1600
