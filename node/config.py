@@ -27,6 +27,7 @@ class LearnerConfig:
     std_x_coef: float = 1.0
     std_y_coef: float = 0.5
     huber_delta: float = 10.0
+    value_clip: float = 0.2  # how far a value prediction may move per update (0: no clip)
     value_coef: float = 1.0
     update: str = "ppo-lag"  # the actor-update rule; a preset sets it
     lagrange_rule: str = "mappo-l"

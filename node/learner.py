@@ -19,14 +19,27 @@ from node.config import LearnerConfig
 from node.update import Batch, make_update_rule
 
 
-def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
+def _linear(inp: int, out: int, gain: float) -> nn.Linear:
+    layer = nn.Linear(inp, out)
+    nn.init.orthogonal_(layer.weight, gain=gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def _mlp(inp: int, hidden: int, out: int, head_gain: float) -> nn.Sequential:
+    """The reference network (MAPPO's MLPBase with layer_N = 1): LayerNorm on the input, two
+    hidden layers Linear → ReLU → LayerNorm with orthogonal weights of gain √2, zero biases,
+    and an orthogonal head of gain ``head_gain`` (0.01 for the action mean, 1 for values)."""
+    relu_gain = nn.init.calculate_gain("relu")
     return nn.Sequential(
         nn.LayerNorm(inp),
-        nn.Linear(inp, hidden),
-        nn.Tanh(),
-        nn.Linear(hidden, hidden),
-        nn.Tanh(),
-        nn.Linear(hidden, out),
+        _linear(inp, hidden, relu_gain),
+        nn.ReLU(),
+        nn.LayerNorm(hidden),
+        _linear(hidden, hidden, relu_gain),
+        nn.ReLU(),
+        nn.LayerNorm(hidden),
+        _linear(hidden, out, head_gain),
     )
 
 
@@ -39,7 +52,7 @@ class GaussianActor(nn.Module):
 
     def __init__(self, inp: int, act: int, cfg: LearnerConfig):
         super().__init__()
-        self.mean = _mlp(inp, cfg.hidden, act)
+        self.mean = _mlp(inp, cfg.hidden, act, head_gain=0.01)
         self.std_param = nn.Parameter(torch.full((act,), cfg.std_x_coef))
         self.x_coef, self.y_coef = cfg.std_x_coef, cfg.std_y_coef
 
@@ -146,14 +159,17 @@ class Learner:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.manual_seed(seed)
         self.actor = GaussianActor(obs_dim, act_dim, cfg)
-        self.critic = _mlp(obs_dim, cfg.hidden, 1)
-        self.cost_critic = _mlp(obs_dim, cfg.hidden, 1)
+        self.critic = _mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
+        self.cost_critic = _mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
         # fused Adam: one kernel per step instead of a dozen ops per parameter
         self.actor_opt = torch.optim.Adam(
             self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5, fused=True
         )
         self.critic_opt = torch.optim.Adam(
-            self._critic_parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
+            self.critic.parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
+        )
+        self.cost_critic_opt = torch.optim.Adam(
+            self.cost_critic.parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
         )
         self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
         self.lagrange = LagrangeMultiplier(
@@ -177,9 +193,6 @@ class Learner:
         self._batch: Batch | None = None
         self._critic_job = None
         self._critic_losses: list[tuple[float, float]] = []
-
-    def _critic_parameters(self) -> list[nn.Parameter]:
-        return list(self.critic.parameters()) + list(self.cost_critic.parameters())
 
     # ------------------------------------------------------------------ acting
 
@@ -215,9 +228,12 @@ class Learner:
     # ------------------------------------------------------------------ training
 
     @torch.no_grad()
+    def _predict(self, net: nn.Module, obs: np.ndarray) -> np.ndarray:
+        """The critic's output, in the normalised units it is trained in."""
+        return net(torch.as_tensor(obs, dtype=torch.float32)).squeeze(-1).numpy()
+
     def _values(self, net: nn.Module, norm: RunningNorm, obs: np.ndarray) -> np.ndarray:
-        out = net(torch.as_tensor(obs, dtype=torch.float32)).squeeze(-1).numpy()
-        return norm.denormalize(out.astype(np.float64))
+        return norm.denormalize(self._predict(net, obs).astype(np.float64))
 
     def prepare(self, last_obs: np.ndarray) -> None:
         """After a full rollout: values, GAE for reward and cost, normalised targets. The
@@ -232,7 +248,8 @@ class Learner:
             ("reward", self.critic, self.value_norm, d.rewards),
             ("cost", self.cost_critic, self.cost_norm, d.costs),
         ):
-            values = self._values(net, norm, d.obs.reshape(T * B, -1)).reshape(T, B)
+            predicted = self._predict(net, d.obs.reshape(T * B, -1))
+            values = norm.denormalize(predicted.astype(np.float64)).reshape(T, B)
             nxt = np.empty_like(values)
             nxt[:-1] = values[1:]
             nxt[-1] = self._values(net, norm, last_obs)
@@ -251,6 +268,7 @@ class Learner:
             norm.update(ret)
             prepared[f"{key}_advantage"] = adv.reshape(-1)
             prepared[f"{key}_return"] = norm.normalize(ret).reshape(-1)
+            prepared[f"{key}_value"] = predicted  # the clipped value loss's anchor
         # copies: the critics may still train on them while the next rollout refills the buffer
         self._batch = Batch(
             obs=torch.tensor(d.obs.reshape(T * B, -1)),
@@ -272,29 +290,46 @@ class Learner:
     def start_critics(self) -> None:
         """Queue this iteration's critic update; run it with ``critic_step`` (one minibatch
         at a time, e.g. while waiting for messages) or ``finish_critics``."""
-        batch = self._batch
-        ret_r = torch.as_tensor(batch.reward_return, dtype=torch.float32)
-        ret_c = torch.as_tensor(batch.cost_return, dtype=torch.float32)
-        self._critic_job = self._critic_minibatches(batch.obs, ret_r, ret_c)
+        self._critic_job = self._critic_minibatches(self._batch)
         self._critic_losses = []
 
-    def _critic_minibatches(self, obs_all: torch.Tensor, ret_r: torch.Tensor, ret_c: torch.Tensor):
-        cfg, params = self.cfg, self._critic_parameters()
-        for idx in self._minibatches(len(ret_r), self.critic_rng):
-            obs = obs_all[idx]
-            loss_r = nn.functional.huber_loss(
-                self.critic(obs).squeeze(-1), ret_r[idx], delta=cfg.huber_delta
-            )
-            loss_c = nn.functional.huber_loss(
-                self.cost_critic(obs).squeeze(-1), ret_c[idx], delta=cfg.huber_delta
-            )
-            loss = cfg.value_coef * (loss_r + loss_c)
-            self.critic_opt.zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
-            self.critic_opt.step()
-            self._critic_losses.append(torch.stack([loss_r.detach(), loss_c.detach()]))
+    def _critic_minibatches(self, batch: Batch):
+        def tensor(x: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(x, dtype=torch.float32)
+
+        critics = (
+            (self.critic, self.critic_opt, tensor(batch.reward_return), tensor(batch.reward_value)),
+            (
+                self.cost_critic,
+                self.cost_critic_opt,
+                tensor(batch.cost_return),
+                tensor(batch.cost_value),
+            ),
+        )
+        for idx in self._minibatches(len(batch), self.critic_rng):
+            obs = batch.obs[idx]
+            losses = []
+            for net, opt, target, anchor in critics:
+                loss = self._value_loss(net(obs).squeeze(-1), target[idx], anchor[idx])
+                opt.zero_grad()
+                (self.cfg.value_coef * loss).backward()
+                nn.utils.clip_grad_norm_(net.parameters(), self.cfg.max_grad_norm, foreach=True)
+                opt.step()
+                losses.append(loss.detach())
+            self._critic_losses.append(torch.stack(losses))
             yield
+
+    def _value_loss(self, pred: torch.Tensor, target: torch.Tensor, anchor: torch.Tensor):
+        """Huber loss, clipped as in MAPPO: the prediction may move at most ``value_clip``
+        (normalised units) from its value at collection before the loss stops rewarding it."""
+        delta, clip = self.cfg.huber_delta, self.cfg.value_clip
+        loss = nn.functional.huber_loss(pred, target, reduction="none", delta=delta)
+        if clip > 0:
+            clipped = anchor + (pred - anchor).clamp(-clip, clip)
+            loss = torch.max(
+                loss, nn.functional.huber_loss(clipped, target, reduction="none", delta=delta)
+            )
+        return loss.mean()
 
     @property
     def critics_pending(self) -> bool:
@@ -361,6 +396,7 @@ class Learner:
             "critic": self.critic.state_dict(),
             "cost_critic": self.cost_critic.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
+            "cost_critic_opt": self.cost_critic_opt.state_dict(),
             "value_norm": self.value_norm.state_dict(),
             "cost_norm": self.cost_norm.state_dict(),
             "critic_rng": self.critic_rng.bit_generator.state,
@@ -386,6 +422,7 @@ class Learner:
         self.cost_critic.load_state_dict(state["cost_critic"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
+        self.cost_critic_opt.load_state_dict(state["cost_critic_opt"])
         self.value_norm.load_state_dict(state["value_norm"])
         self.cost_norm.load_state_dict(state["cost_norm"])
         self.lagrange.load_state_dict(state["lagrange"])

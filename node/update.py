@@ -28,6 +28,8 @@ class Batch:
     reward_return: np.ndarray  # [N] the reward critic's targets (normalised units)
     cost_advantage: np.ndarray  # [N] GAE of the cost
     cost_return: np.ndarray  # [N] the cost critic's targets (normalised units)
+    reward_value: np.ndarray  # [N] the reward critic's prediction at collection (normalised)
+    cost_value: np.ndarray  # [N] the cost critic's, likewise
     episode_cost: float  # J_c: this agent's mean episode cost in the rollout
 
     def __len__(self) -> int:

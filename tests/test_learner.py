@@ -3,6 +3,7 @@ whose numbers do not depend on when it runs."""
 
 import numpy as np
 import pytest
+import torch
 
 from node.config import LearnerConfig
 from node.learner import Learner
@@ -60,3 +61,45 @@ def test_checkpoint_round_trip_continues_bit_for_bit():
     np.testing.assert_array_equal(a.parameters_vector(), b.parameters_vector())
     with pytest.raises(ValueError, match="checkpoint is of agent 0, not 1"):
         Learner(1, OBS, ACT, LearnerConfig(), 0, T, B).load_state_dict(a.state_dict())
+
+
+def test_a_fresh_policy_acts_like_a_mean_zero_gaussian_on_manyagent_ant():
+    """The reference network's action-mean head (orthogonal, gain 0.01) starts at a mean
+    |μ| < 0.01,
+    so a fresh policy scores within 10% of a mean-zero Gaussian of the same σ₀; with
+    PyTorch's default head it started about 350 lower (docs/algorithm.md)."""
+    from coordinator.config import load_config
+    from node.learner import make_learner
+    from simulator.env import VecEnv
+
+    run = load_config(None, {"task": "manyagent_ant_6x1", "num_envs": 4, "kappa": 1})
+    topology = run.topology()
+    learners = [make_learner(run, topology, i) for i in range(6)]
+    env = VecEnv("manyagent_ant_6x1", num_envs=4)
+
+    def episode_return(act) -> float:
+        states = env.reset(seed=0)
+        total = np.zeros(4)
+        for _ in range(1000):
+            result = env.step(act(states))
+            total += result.reward
+            states = result.states
+        return float(total.mean())
+
+    means = []
+
+    def fresh(states):
+        actions = []
+        for i, learner in enumerate(learners):
+            x = topology.inputs(states, i)
+            with torch.no_grad():
+                means.append(learner.actor.mean(torch.from_numpy(x)).abs().mean().item())
+            actions.append(learner.act(x)[0])
+        return actions
+
+    sigma = float(torch.exp(learners[0].actor.log_std()).mean().detach())
+    g = np.random.default_rng(0)
+    fresh_return = episode_return(fresh)
+    zero_mean = episode_return(lambda s: [sigma * g.standard_normal((4, 4)) for _ in range(6)])
+    assert np.mean(means) < 0.01  # PyTorch's default head: about 0.13
+    assert abs(fresh_return - zero_mean) < 0.1 * abs(zero_mean), (fresh_return, zero_mean)

@@ -22,6 +22,8 @@ def _batch(seed: int = 0, episode_cost: float = 40.0) -> Batch:
         reward_return=g.standard_normal(N),
         cost_advantage=g.standard_normal(N),
         cost_return=g.standard_normal(N),
+        reward_value=g.standard_normal(N),
+        cost_value=g.standard_normal(N),
         episode_cost=episode_cost,
     )
 
