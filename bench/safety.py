@@ -26,9 +26,9 @@ SETTINGS = {
     "learner.actor_lr": 1e-3,
     "learner.minibatches": 4,
     "learner.entropy_coef": 0.0,
-    "learner.lagrange_rule": "pid",
-    "learner.pid_kp": 1.0,
-    "learner.pid_ki": 1.0,
+    "learner.lagrange.rule": "pid",
+    "learner.lagrange.kp": 1.0,
+    "learner.lagrange.ki": 1.0,
     "learner.cost_limit": 0.0,
 }
 

@@ -7,7 +7,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from node.config import LearnerConfig
+from node.config import LEGACY_LAGRANGE_KEYS, LearnerConfig
 from simulator.catalog import Topology, make_topology
 from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS
@@ -195,8 +195,12 @@ class RunConfig:
     def to_toml(self) -> str:
         top = {k: v for k, v in asdict(self).items() if k != "learner"}
         lines = [f"{k} = {_toml_value(v)}" for k, v in top.items() if v is not None]
+        learner = asdict(self.learner)
+        lagrange = learner.pop("lagrange")
         lines += ["", "[learner]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in asdict(self.learner).items()]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in learner.items()]
+        lines += ["", "[learner.lagrange]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in lagrange.items()]
         return "\n".join(lines) + "\n"
 
 
@@ -241,6 +245,7 @@ def config_from_toml(
             raise ConfigError(f"{where} is not valid TOML: {err}") from None
     merged = {k: v for k, v in data.items() if k != "learner"}
     learner = dict(data.get("learner", {}))
+    lagrange = dict(learner.pop("lagrange", {}))
     # run directories from before update rules recorded `lagrangian`, which the preset
     # always overrode: what ran follows from the preset
     learner.pop("lagrangian", None)
@@ -252,12 +257,20 @@ def config_from_toml(
                 "learner.lagrangian is gone: the preset chooses the update rule "
                 "(mappo-l and scal-mappo-l are Lagrangian, happo is not)"
             )
-        if key.startswith("learner."):
+        if key.startswith("learner.lagrange."):
+            lagrange[key.removeprefix("learner.lagrange.")] = value
+        elif key.startswith("learner."):
             learner[key.removeprefix("learner.")] = value
         else:
             merged[key] = value
+    # the flat names of the Lagrangian settings from before [learner.lagrange]
+    for old, new in LEGACY_LAGRANGE_KEYS.items():
+        if old in learner:
+            lagrange.setdefault(new, learner.pop(old))
     cfg = _apply(cfg, merged, "")
-    cfg = replace(cfg, learner=_apply(cfg.learner, learner, "learner."))
+    learner_cfg = _apply(cfg.learner, learner, "learner.")
+    learner_cfg.lagrange = _apply(learner_cfg.lagrange, lagrange, "learner.lagrange.")
+    cfg = replace(cfg, learner=learner_cfg)
     _check_types(cfg)
     return _with_preset_update(cfg, "update" in learner).validate()
 
@@ -281,11 +294,12 @@ def _check_types(cfg: RunConfig) -> None:
         value = getattr(cfg, name)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
             raise ConfigError(f"{name} must be an integer, got {value!r}")
-    for target, prefix in ((cfg, ""), (cfg.learner, "learner.")):
+    targets = ((cfg, ""), (cfg.learner, "learner."), (cfg.learner.lagrange, "learner.lagrange."))
+    for target, prefix in targets:
         defaults = type(target)()
         for f in fields(target):
             value, default = getattr(target, f.name), getattr(defaults, f.name)
-            if f.name == "learner" or value is None or default is None:
+            if f.name in ("learner", "lagrange") or value is None or default is None:
                 continue
             if (
                 isinstance(default, bool) != isinstance(value, bool)

@@ -92,11 +92,22 @@ def compound_factor(ratios: list[np.ndarray]) -> np.ndarray | None:
     return factor
 
 
+ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8
+
+
 @dataclass
 class LagrangeMultiplier:
-    """λ of one agent. ``rule`` "mappo-l": per minibatch,
-    λ ← max(0, λ + α_λ((1−γ)(J_c − d) + mean(r · A_c)))  (MAPPO-L / SafePO);
-    "pid": per iteration, the PID Lagrangian of Stooke et al. (2020) on e = J_c − d."""
+    """λ of one agent, moved by one of three rules against J_c (episode cost) and d:
+
+    - "mappo-l" (MAPPO-L / SafePO's multi-agent scripts), per minibatch:
+      λ ← max(0, λ + α_λ((1−γ)(J_c − d) + mean(r · A_c)));
+    - "adam" (SafePO's and OmniSafe's PPO-Lag), per iteration: one Adam step of size α_λ on
+      the loss −λ·(J_c − d), then λ projected onto [0, λ_max];
+    - "pid" (Stooke et al., 2020), per iteration, on the error e = (J_c − d)/max(d, 1)
+      normalised by the limit: I ← clip(I + e, 0, λ_max/K_i) (no windup either way),
+      λ = clip(K_p e + K_i I + K_d max(0, e − e_prev), 0, λ_max).
+
+    The adaptive rules ("adam", "pid") pair with the advantage (A − λA_c)/(1 + λ)."""
 
     rule: str = "mappo-l"
     value: float = 0.78
@@ -105,8 +116,16 @@ class LagrangeMultiplier:
     kp: float = 0.1
     ki: float = 0.01
     kd: float = 0.01
+    max_value: float = 100.0
     integral: float = 0.0
     prev_error: float = 0.0
+    adam_m: float = 0.0
+    adam_v: float = 0.0
+    adam_t: int = 0
+
+    @property
+    def adaptive(self) -> bool:
+        return self.rule != "mappo-l"
 
     def minibatch_step(self, episode_cost: float, limit: float, ratio_cost_adv: float) -> None:
         if self.rule == "mappo-l":
@@ -115,15 +134,33 @@ class LagrangeMultiplier:
 
     def iteration_step(self, episode_cost: float, limit: float) -> None:
         if self.rule == "pid":
-            error = episode_cost - limit
-            self.integral = max(0.0, self.integral + error)
-            derivative = max(0.0, error - self.prev_error)
-            self.prev_error = error
-            self.value = max(0.0, self.kp * error + self.ki * self.integral + self.kd * derivative)
+            self._pid_step((episode_cost - limit) / max(limit, 1.0))
+        elif self.rule == "adam":
+            self._adam_step(-(episode_cost - limit))  # d/dλ of the loss −λ·(J_c − d)
+
+    def _pid_step(self, error: float) -> None:
+        ceiling = self.max_value / self.ki if self.ki > 0 else float("inf")
+        self.integral = min(max(0.0, self.integral + error), ceiling)
+        derivative = max(0.0, error - self.prev_error)
+        self.prev_error = error
+        raw = self.kp * error + self.ki * self.integral + self.kd * derivative
+        self.value = min(max(0.0, raw), self.max_value)
+
+    def _adam_step(self, grad: float) -> None:
+        b1, b2 = ADAM_BETAS
+        self.adam_t += 1
+        self.adam_m = b1 * self.adam_m + (1 - b1) * grad
+        self.adam_v = b2 * self.adam_v + (1 - b2) * grad * grad
+        m_hat = self.adam_m / (1 - b1**self.adam_t)
+        v_hat = self.adam_v / (1 - b2**self.adam_t)
+        step = self.lr * m_hat / (np.sqrt(v_hat) + ADAM_EPS)
+        self.value = min(max(0.0, self.value - step), self.max_value)
+
+    _STATE = ("value", "integral", "prev_error", "adam_m", "adam_v", "adam_t")
 
     def state_dict(self) -> dict:
-        return {"value": self.value, "integral": self.integral, "prev_error": self.prev_error}
+        return {name: getattr(self, name) for name in self._STATE}
 
     def load_state_dict(self, state: dict) -> None:
-        self.value, self.integral = state["value"], state["integral"]
-        self.prev_error = state["prev_error"]
+        for name in self._STATE:
+            setattr(self, name, state.get(name, getattr(type(self)(), name)))

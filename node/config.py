@@ -3,11 +3,52 @@ without loading it)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-LAGRANGE_RULES = ("mappo-l", "pid")
+LAGRANGE_RULES = ("mappo-l", "adam", "pid")
+EPISODE_COSTS = ("episodes", "rate")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
 UPDATE_RULE_NAMES = ("ppo", "ppo-lag")
+# flat [learner] names of the Lagrangian settings before they had a table of their own
+LEGACY_LAGRANGE_KEYS = {
+    "lagrange_rule": "rule",
+    "lambda_init": "init",
+    "lambda_lr": "lr",
+    "pid_kp": "kp",
+    "pid_ki": "ki",
+    "pid_kd": "kd",
+}
+
+
+@dataclass
+class LagrangeConfig:
+    """λ of the Lagrangian rule ([learner.lagrange]; docs/algorithm.md). Defaults are
+    MAPPO-L's: its per-minibatch rule with α_λ = 1e-7, J_c over the episodes that ended."""
+
+    rule: str = "mappo-l"  # "mappo-l", "adam" or "pid"
+    init: float = 0.78  # λ₀
+    lr: float = 1e-7  # mappo-l: α_λ per minibatch; adam: the step size per iteration
+    kp: float = 0.1  # pid gains, on the error normalised by the limit
+    ki: float = 0.01
+    kd: float = 0.01
+    max: float = 100.0  # adam and pid: λ is kept in [0, max]
+    # J_c: "episodes", the mean cost of the episodes that ended in the rollout (MAPPO-L);
+    # "rate", the mean per-step cost times the episode length, so ending early does not help
+    episode_cost: str = "episodes"
+
+    def validate(self) -> None:
+        for name, value, options in (
+            ("rule", self.rule, LAGRANGE_RULES),
+            ("episode_cost", self.episode_cost, EPISODE_COSTS),
+        ):
+            if value not in options:
+                raise ValueError(
+                    f"learner.lagrange.{name} {value!r} is unknown; "
+                    f"choose one of {', '.join(options)}"
+                )
+        for name in ("init", "lr", "kp", "ki", "kd", "max"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"learner.lagrange.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -30,13 +71,8 @@ class LearnerConfig:
     value_clip: float = 0.2  # how far a value prediction may move per update (0: no clip)
     value_coef: float = 1.0
     update: str = "ppo-lag"  # the actor-update rule; a preset sets it
-    lagrange_rule: str = "mappo-l"
-    lambda_init: float = 0.78
-    lambda_lr: float = 1e-7
-    pid_kp: float = 0.1
-    pid_ki: float = 0.01
-    pid_kd: float = 0.01
     cost_limit: float = 25.0  # on the episode cost (sum of per-step costs over an episode)
+    lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)
 
     def validate(self) -> None:
         positive = ("actor_lr", "critic_lr", "gamma", "max_grad_norm", "std_x_coef", "std_y_coef")
@@ -53,8 +89,4 @@ class LearnerConfig:
                 f"learner.update {self.update!r} is unknown; "
                 f"choose one of {', '.join(UPDATE_RULE_NAMES)}"
             )
-        if self.lagrange_rule not in LAGRANGE_RULES:
-            raise ValueError(
-                f"learner.lagrange_rule {self.lagrange_rule!r} is unknown; "
-                f"choose one of {', '.join(LAGRANGE_RULES)}"
-            )
+        self.lagrange.validate()

@@ -172,14 +172,9 @@ class Learner:
             self.cost_critic.parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
         )
         self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
+        lag = cfg.lagrange
         self.lagrange = LagrangeMultiplier(
-            cfg.lagrange_rule,
-            cfg.lambda_init,
-            cfg.lambda_lr,
-            cfg.gamma,
-            cfg.pid_kp,
-            cfg.pid_ki,
-            cfg.pid_kd,
+            lag.rule, lag.init, lag.lr, cfg.gamma, lag.kp, lag.ki, lag.kd, lag.max
         )
         self.update_rule = make_update_rule(cfg)
         self.generator = torch.Generator().manual_seed(seed)
@@ -218,9 +213,10 @@ class Learner:
             acc[b] = 0.0
 
     def episode_cost(self) -> float:
-        """J_c: mean cost of the episodes that ended this rollout; without any, the running
-        per-step rate scaled to an episode."""
-        if self.recent_episode_costs:
+        """J_c (``learner.lagrange.episode_cost``): "episodes", the mean cost of the episodes
+        that ended this rollout, or without any the per-step rate scaled to an episode;
+        "rate", always the per-step rate of the rollout times the episode length."""
+        if self.recent_episode_costs and self.cfg.lagrange.episode_cost == "episodes":
             return float(np.mean(self.recent_episode_costs))
         d = self.buffer.data
         return float(d.costs[: self.buffer.t].mean() * self.episode_length)

@@ -101,15 +101,17 @@ class PPOClip:
 
 
 class PPOLagrangian(PPOClip):
-    """PPO-clip on the Lagrangian advantage A − λ·A_c, with λ moved by its rule
-    (``learner.lagrange_rule``) after each minibatch and after the epochs."""
+    """PPO-clip on the Lagrangian advantage, with λ moved by its rule
+    (``learner.lagrange.rule``) after each minibatch and after the epochs: A − λ·A_c under
+    MAPPO-L's rule, (A − λ·A_c)/(1 + λ) under the adaptive ones, whose λ can grow large."""
 
     name = "ppo-lag"
 
     def advantage(
         self, reward: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
     ) -> torch.Tensor:
-        return reward - lagrange.value * cost
+        lam = lagrange.value
+        return (reward - lam * cost) / (1 + lam) if lagrange.adaptive else reward - lam * cost
 
     def after_minibatch(
         self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier

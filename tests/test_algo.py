@@ -64,17 +64,46 @@ def test_lambda_rises_above_the_limit_and_falls_to_zero_below_it():
     assert lag.value == 0.0
 
 
-def test_pid_lagrangian():
-    lag = LagrangeMultiplier("pid", value=0.0, kp=0.5, ki=0.1, kd=0.0)
+def test_pid_lagrangian_on_the_error_normalised_by_the_limit():
+    lag = LagrangeMultiplier("pid", value=0.0, kp=0.5, ki=0.1, kd=0.0, max_value=100.0)
+    lag.iteration_step(episode_cost=30.0, limit=20.0)  # e = 10 / 20 = 0.5
+    assert lag.value == pytest.approx(0.5 * 0.5 + 0.1 * 0.5)
     lag.iteration_step(episode_cost=30.0, limit=20.0)
-    assert lag.value == pytest.approx(0.5 * 10 + 0.1 * 10)
-    lag.iteration_step(episode_cost=30.0, limit=20.0)
-    assert lag.value == pytest.approx(0.5 * 10 + 0.1 * 20)
+    assert lag.value == pytest.approx(0.5 * 0.5 + 0.1 * 1.0)
     for _ in range(5):
-        lag.iteration_step(episode_cost=0.0, limit=20.0)
-    assert lag.value == 0.0
+        lag.iteration_step(episode_cost=0.0, limit=20.0)  # e = -1: the integral stops at 0
+    assert lag.value == 0.0 and lag.integral == 0.0
     lag.minibatch_step(100.0, 0.0, 1.0)  # the PID rule ignores minibatch steps
     assert lag.value == 0.0
+    # far over the limit for long: λ stops at λ_max and the integral at λ_max / K_i, so
+    # it unwinds as soon as the cost is back under the limit
+    for _ in range(1000):
+        lag.iteration_step(episode_cost=400.0, limit=20.0)
+    assert lag.value == 100.0 and lag.integral == pytest.approx(100.0 / 0.1)
+    lag.iteration_step(episode_cost=0.0, limit=20.0)
+    assert lag.value < 100.0
+    zero_limit = LagrangeMultiplier("pid", value=0.0, kp=1.0, ki=0.0, kd=0.0)
+    zero_limit.iteration_step(episode_cost=3.0, limit=0.0)  # normalised by max(d, 1)
+    assert zero_limit.value == pytest.approx(3.0)
+
+
+def test_adam_lagrangian_rises_over_the_limit_and_falls_under_it():
+    """One Adam step on −λ·(J_c − d) per iteration: the first step has size lr (Adam's
+    bias-corrected m/√v is ±1), and λ stays in [0, λ_max]."""
+    lag = LagrangeMultiplier("adam", value=0.78, lr=0.035, max_value=2.0)
+    lag.iteration_step(episode_cost=50.0, limit=25.0)
+    assert lag.value == pytest.approx(0.78 + 0.035, abs=1e-9)
+    for _ in range(200):
+        lag.iteration_step(episode_cost=50.0, limit=25.0)
+    assert lag.value == 2.0
+    for _ in range(400):
+        lag.iteration_step(episode_cost=0.0, limit=25.0)
+    assert lag.value == 0.0
+    lag.minibatch_step(100.0, 0.0, 1.0)  # only per iteration
+    assert lag.value == 0.0
+    restored = LagrangeMultiplier("adam", lr=0.035)
+    restored.load_state_dict(lag.state_dict())
+    assert restored.state_dict() == lag.state_dict()
 
 
 def test_running_norm_matches_numpy():

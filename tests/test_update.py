@@ -48,7 +48,7 @@ def test_registry_names_every_rule_once():
 
 
 def test_lagrangian_rule_with_lambda_held_at_zero_is_ppo():
-    cfg = LearnerConfig(lambda_lr=0.0)
+    cfg = LearnerConfig()
     ppo = _run(PPOClip(cfg), LagrangeMultiplier(value=0.0, lr=0.0))
     lag = _run(PPOLagrangian(cfg), LagrangeMultiplier(value=0.0, lr=0.0))
     np.testing.assert_array_equal(ppo[0], lag[0])
@@ -57,7 +57,7 @@ def test_lagrangian_rule_with_lambda_held_at_zero_is_ppo():
 
 
 def test_lagrangian_rule_moves_lambda_and_changes_the_step():
-    cfg = LearnerConfig(lambda_lr=0.5)
+    cfg = LearnerConfig()
     lagrange = LagrangeMultiplier(value=1.0, lr=0.5)
     _, _, lag_params = _run(PPOLagrangian(cfg), lagrange)
     # J_c = 40 over the limit of 25: λ rises from 1.0 (8 minibatch steps)
@@ -75,3 +75,12 @@ def test_factor_weights_the_surrogate():
     half = _run(PPOClip(cfg), LagrangeMultiplier(), factor=np.repeat([0.0, 1.0], N // 2))
     assert not np.array_equal(half[0], none[0])
     assert set(none[1]) == {"actor_loss", "entropy", "kl"}
+
+
+def test_adaptive_rules_scale_the_lagrangian_advantage_by_one_plus_lambda():
+    rule = PPOLagrangian(LearnerConfig())
+    reward, cost = torch.tensor([1.0, -2.0]), torch.tensor([0.5, 1.0])
+    paper = LagrangeMultiplier("mappo-l", value=3.0)
+    adaptive = LagrangeMultiplier("pid", value=3.0)
+    torch.testing.assert_close(rule.advantage(reward, cost, paper), reward - 3.0 * cost)
+    torch.testing.assert_close(rule.advantage(reward, cost, adaptive), (reward - 3.0 * cost) / 4)
