@@ -12,7 +12,7 @@ import tomllib
 from rich.console import Console
 from rich.table import Table
 
-from coordinator.config import PRESETS, ConfigError, load_config
+from coordinator.config import PRESETS, PROFILES, ConfigError, load_config
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.tasks import TASK_VERSION, TaskError, make_task
 
@@ -100,6 +100,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 "config",
                 "task",
                 "preset",
+                "profile",
                 "kappa",
                 "seed",
                 "run_dir",
@@ -120,6 +121,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         overrides = {
             "task": args.task,
             "preset": args.preset,
+            "profile": args.profile,
             "kappa": args.kappa,
             "seed": args.seed,
             "steps": args.steps,
@@ -330,6 +332,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML file with run settings")
     p.add_argument("--task")
     p.add_argument("--preset", help=f"one of {', '.join(PRESETS)}")
+    p.add_argument(
+        "--profile",
+        choices=tuple(PROFILES),
+        help="learner settings: paper (MACPO's MAPPO-L scripts, λ nearly fixed) or default "
+        "(the paper's PPO settings with a Lagrangian that enforces the limit)",
+    )
     p.add_argument("--kappa", type=int)
     p.add_argument("--steps", type=int, help="total env steps (multiple of the rollout)")
     p.add_argument("--seed", type=int)

@@ -50,11 +50,22 @@ PRESETS: dict[str, Preset] = {
 }
 
 
+# Learner settings under the config file and --set, by profile. "paper" is MACPO's
+# scripts for MAPPO-L (the LearnerConfig defaults: λ moves by α_λ = 1e-7, so the cost acts
+# as a fixed penalty). "default" keeps the paper's PPO settings and makes the Lagrangian
+# enforce the limit; docs/results.md has the runs behind it.
+PROFILES: dict[str, dict] = {
+    "paper": {},
+    "default": {"lagrange": {"rule": "adam", "lr": 0.035, "episode_cost": "rate"}},
+}
+
+
 @dataclass
 class RunConfig:
     task: str = "manyagent_ant_6x1"
     task_version: int = TASK_VERSION  # of the tasks' physics, rewards and costs (docs/tasks.md)
     preset: str = "scal-mappo-l"
+    profile: str = "default"  # the learner settings beneath the file and --set (PROFILES)
     kappa: int | None = None  # scal-mappo-l default: 1
     graph: str = "body"
     cost_mode: str = "team"
@@ -263,10 +274,21 @@ def config_from_toml(
             learner[key.removeprefix("learner.")] = value
         else:
             merged[key] = value
-    # the flat names of the Lagrangian settings from before [learner.lagrange]
+    # the flat names of the Lagrangian settings from before [learner.lagrange]; a run
+    # directory that has them is from before profiles, and it ran the paper's settings
+    if "profile" not in merged and any(old in learner for old in LEGACY_LAGRANGE_KEYS):
+        merged["profile"] = "paper"
     for old, new in LEGACY_LAGRANGE_KEYS.items():
         if old in learner:
             lagrange.setdefault(new, learner.pop(old))
+    profile = merged.get("profile", cfg.profile)
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown profile {profile!r}; choose one of {', '.join(PROFILES)}")
+    for key, value in PROFILES[profile].get("lagrange", {}).items():
+        lagrange.setdefault(key, value)
+    for key, value in PROFILES[profile].items():
+        if key != "lagrange":
+            learner.setdefault(key, value)
     cfg = _apply(cfg, merged, "")
     learner_cfg = _apply(cfg.learner, learner, "learner.")
     learner_cfg.lagrange = _apply(learner_cfg.lagrange, lagrange, "learner.lagrange.")

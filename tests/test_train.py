@@ -289,3 +289,20 @@ def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path):
     assert "only --steps and --endpoint may change" in out.stderr
     resumed = resume_run(run, 1600, endpoint="tcp/127.0.0.1:7999")
     assert resumed.cfg.endpoint == "tcp/127.0.0.1:7999" and resumed.cfg.steps == 1600
+
+
+def test_profiles_set_the_learner_beneath_file_and_flags():
+    default, paper = small(), small(profile="paper")
+    assert default.profile == "default" and default.learner.lagrange.rule == "adam"
+    assert default.learner.lagrange.episode_cost == "rate"
+    assert paper.learner.lagrange.rule == "mappo-l" and paper.learner.lagrange.lr == 1e-7
+    assert paper.learner.actor_lr == default.learner.actor_lr == 9e-5  # the paper's PPO
+    assert small(**{"learner.lagrange.rule": "pid"}).learner.lagrange.rule == "pid"
+    assert config_from_toml(default.to_toml()) == default
+    assert config_from_toml(paper.to_toml()) == paper
+    # a run directory from before profiles (flat Lagrangian names) ran the paper's settings
+    old = paper.to_toml().replace('profile = "paper"\n', "")
+    old = old.split("[learner.lagrange]")[0] + 'lagrange_rule = "mappo-l"\n'
+    assert config_from_toml(old).learner.lagrange == paper.learner.lagrange
+    with pytest.raises(ConfigError, match="unknown profile 'fast'; choose one of paper, default"):
+        small(profile="fast")
