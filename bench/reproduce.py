@@ -10,6 +10,7 @@ Groups:
 - kappa:    Scal-MAPPO-L on manyagent_ant_6x1 with κ = 0, 1, 2, 3 and the diameter (5)
 - presets:  scal-mappo-l, mappo-l, happo, ippo on manyagent_ant_2x3, 3x2 and 6x1
 - velocity: mappo-l on ant_2x4_velocity (SafePO's published setting)
+- profiles: mappo-l on manyagent_ant_6x1 with the paper profile next to the default one
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ PER_ITERATION = SETTINGS["num_envs"] * SETTINGS["rollout_length"]  # env steps
 FINAL_ITERATIONS = 4
 RESULTS = Path("docs/results.md")  # the analysis (by hand), next to the generated tables
 TABLES = Path("docs/results/tables.md")
-GROUPS = ("kappa", "presets", "velocity")
+GROUPS = ("kappa", "presets", "velocity", "profiles")
 
 
 @dataclass(frozen=True)
@@ -49,17 +50,20 @@ class Experiment:
     preset: str
     kappa: int | None
     seed: int
+    profile: str = "default"
 
     @property
     def name(self) -> str:
         k = "" if self.kappa is None else f"-k{self.kappa}"
-        return f"{self.group}-{self.task}-{self.preset}{k}-s{self.seed}"
+        p = "" if self.profile == "default" else f"-{self.profile}"
+        return f"{self.group}-{self.task}-{self.preset}{k}{p}-s{self.seed}"
 
     @property
     def setting(self) -> str:
         """The experiment without its seed: what the table groups by."""
         k = "" if self.kappa is None else f" κ={self.kappa}"
-        return f"{self.task} {self.preset}{k}"
+        p = "" if self.profile == "default" else f" ({self.profile} profile)"
+        return f"{self.task} {self.preset}{k}{p}"
 
 
 def experiments(seeds: list[int], only: list[str]) -> list[Experiment]:
@@ -78,11 +82,23 @@ def experiments(seeds: list[int], only: list[str]) -> list[Experiment]:
                 ]
         if "velocity" in only:
             out.append(Experiment("velocity", "ant_2x4_velocity", "mappo-l", None, seed))
+        if "profiles" in only:
+            out += [
+                Experiment("profiles", "manyagent_ant_6x1", "mappo-l", None, seed, profile)
+                for profile in ("paper", "default")
+            ]
     return out
 
 
 def overrides(exp: Experiment, steps: int) -> dict:
-    over = {**SETTINGS, "task": exp.task, "preset": exp.preset, "seed": exp.seed, "steps": steps}
+    over = {
+        **SETTINGS,
+        "task": exp.task,
+        "preset": exp.preset,
+        "profile": exp.profile,
+        "seed": exp.seed,
+        "steps": steps,
+    }
     if exp.kappa is not None:
         over["kappa"] = exp.kappa
     return over
