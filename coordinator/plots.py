@@ -64,6 +64,10 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
         }
         for ax, col in ((ax_r, "episode_reward"), (ax_c, "episode_cost_mean")):
             ax.plot(*episode_curve(rows, col, window), **style)
+    for limit in sorted({load_run_config(d)[0].learner.cost_limit for d in dirs}):
+        ax_c.axhline(
+            limit, color="black", linestyle=":", linewidth=1, label=f"cost limit {limit:g}"
+        )
     ax_r.set(title="episode reward (the latest episode of each copy)", xlabel="env steps")
     ax_c.set(title="episode cost (mean over agents, same episodes)", xlabel="env steps")
     ax_c.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))

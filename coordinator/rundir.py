@@ -187,9 +187,9 @@ class RunDir:
 
     # ---------------------------------------------------------------- plots
 
-    def plot(self, window: int = 1) -> Path:
+    def plot(self, window: int = 1, cost_limit: float | None = None) -> Path:
         """curves.png: reward and per-agent cost, each point pooled over ``window`` rows
-        (one episode length; see ``episode_curve``)."""
+        (one episode length; see ``episode_curve``), with the cost limit as a line."""
         import matplotlib
 
         matplotlib.use("Agg")
@@ -202,6 +202,8 @@ class RunDir:
         cost_cols = [k for k in (rows[0] if rows else {}) if k.startswith("episode_cost.")]
         for col in cost_cols:
             ax_c.plot(*episode_curve(rows, col, window), label=col.split(".", 1)[1])
+        if cost_limit is not None:
+            ax_c.axhline(cost_limit, color="black", linestyle=":", linewidth=1, label="limit")
         ax_c.set(title="episode cost per agent", xlabel="env steps")
         if 0 < len(cost_cols) <= 12:
             ax_c.legend(title="agent", fontsize="small")

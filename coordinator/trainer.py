@@ -112,7 +112,8 @@ class BaseRunner:
             self.run_dir.close()
         if self.run_dir.read_metrics():
             episode_length = cfg.resolved_episode_length(self.task.episode_length)
-            self.run_dir.plot(rows_per_episode(episode_length, cfg.rollout_length))
+            window = rows_per_episode(episode_length, cfg.rollout_length)
+            self.run_dir.plot(window, cost_limit=cfg.learner.cost_limit)
         return rows
 
 
