@@ -15,6 +15,8 @@ KEEP of them: the coordinator's checkpoint may lag a fast process by a few itera
 from __future__ import annotations
 
 import json
+import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,3 +75,54 @@ def keep_latest(directory: Path, stem: str, ext: str, keep: int = KEEP) -> None:
     )
     for old in files[:-keep]:
         old.unlink(missing_ok=True)
+
+
+class IterationStore:
+    """One process's state per iteration, ``<dir>/<stem>.it<k>.<ext>``: written atomically
+    (a temporary file, then a rename), the last KEEP kept. ``owner`` names the process in
+    the error a missing state gives."""
+
+    def __init__(self, directory: Path | None, stem: str, ext: str, owner: str):
+        self.directory, self.stem, self.ext, self.owner = directory, stem, ext, owner
+
+    def save(self, iteration: int, write: Callable[[Path], None]) -> Path:
+        """``write(path)`` writes the state; it lands as iteration ``iteration``'s file."""
+        path = iteration_file(self.directory, self.stem, iteration, self.ext)
+        tmp = path.with_suffix(".tmp")
+        write(tmp)
+        os.replace(tmp, path)
+        keep_latest(self.directory, self.stem, self.ext)
+        return path
+
+    def existing(self, iteration: int) -> Path:
+        """The file of iteration ``iteration``, or an error that says how to get it."""
+        if self.directory is None:
+            raise ValueError(
+                f"{self.owner}: the run resumes at iteration {iteration}, but no --save-dir "
+                "was given to load its state from; start it with the --save-dir it had"
+            )
+        path = iteration_file(self.directory, self.stem, iteration, self.ext)
+        if not path.is_file():
+            raise ValueError(
+                f"{self.owner}: the run resumes at iteration {iteration}, but {path} is "
+                f"missing (is --save-dir {self.directory} the directory it saved to?)"
+            )
+        return path
+
+
+def run_role(bus, name: str, me: str, position: Position, start: Callable) -> None:
+    """The life of a simulator or node process. ``start(position)`` loads the process's
+    state of ``position.iteration`` and returns what runs it to the end; with a restart
+    (epoch > 0) the process reports ready first. A rewind raised while it runs starts it
+    again from the position it names."""
+    while True:
+        try:
+            run = start(position)
+            bus.epoch = position.epoch
+            if position.epoch > 0:
+                bus.put(bus.keys.report(me), ready(position))
+            run()
+            return
+        except Rewind as rewind:
+            print(f"{name}: {rewind}", flush=True)
+            position = rewind.position

@@ -21,15 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bus.control import (
-    START,
-    Position,
-    Rewind,
-    iteration_file,
-    keep_latest,
-    ready,
-    rewind_from,
-)
+from bus.control import START, IterationStore, Position, rewind_from, run_role
 from bus.keys import COORDINATOR
 from bus.schema import columns_problem, group_problem, token_check
 from bus.session import Bus
@@ -63,35 +55,16 @@ def run_node(
     bus.subscribe(bus.keys.ctl("stop"))
     bus.subscribe(bus.keys.ctl("rewind"))
     bus.declare_alive("node", agent)
-    while True:
+    store = IterationStore(save_dir, f"agent_{agent}", "pt", f"node {agent}")
+
+    def start(position: Position):
         learner = make_learner(cfg, topology, agent)
         if position.iteration > 0:
-            learner.load_state_dict(_load(save_dir, agent, position.iteration))
-        bus.epoch = position.epoch
-        node = _Node(bus, learner, cfg, topology, save_dir, position.iteration)
-        if position.epoch > 0:
-            bus.put(bus.keys.report(agent), ready(position))
-        try:
-            node.run()
-            return
-        except Rewind as rewind:
-            print(f"node {agent}: {rewind}", flush=True)
-            position = rewind.position
+            state = torch.load(store.existing(position.iteration), weights_only=False)
+            learner.load_state_dict(state)
+        return _Node(bus, learner, cfg, topology, store, position.iteration).run
 
-
-def _load(save_dir: Path | None, agent: int, iteration: int) -> dict:
-    if save_dir is None:
-        raise ValueError(
-            f"node {agent}: the run resumes at iteration {iteration}, but this node has no "
-            "--save-dir to load its state from; start it with the --save-dir it had"
-        )
-    path = iteration_file(save_dir, f"agent_{agent}", iteration, "pt")
-    if not path.is_file():
-        raise ValueError(
-            f"node {agent}: the run resumes at iteration {iteration}, but {path} is missing "
-            f"(is --save-dir {save_dir} the directory this node saved to?)"
-        )
-    return torch.load(path, weights_only=False)
+    run_role(bus, f"node {agent}", agent, position, start)
 
 
 def _state_check(sizes: list[int], last_seq: int, dim: int):
@@ -106,11 +79,11 @@ def _state_check(sizes: list[int], last_seq: int, dim: int):
 
 
 class _Node:
-    def __init__(self, bus: Bus, learner: Learner, cfg, topology, save_dir, first: int):
+    def __init__(self, bus: Bus, learner: Learner, cfg, topology, store, first: int):
         self.bus, self.learner, self.cfg, self.topology = bus, learner, cfg, topology
         self.first = first  # the iteration it starts after (its state is loaded)
         self.agent, self.hood = learner.agent, topology.neighbourhoods[learner.agent]
-        self.sequential, self.save_dir = cfg.preset_spec.sequential, save_dir
+        self.sequential, self.store = cfg.preset_spec.sequential, store
         self.slices = group_slices(cfg.num_envs, cfg.env_groups)
         self.inbox = _Inbox(bus, self.hood, idle=self._background)
         self.unreported: dict | None = None  # the iteration whose critics still train
@@ -196,7 +169,7 @@ class _Node:
             return
         pending, self.unreported = self.unreported, None
         stats = {**self.learner.finish_critics(), **pending["stats"]}
-        if self.save_dir is not None:
+        if self.store.directory is not None:
             self._save(pending["iteration"], pending["actor_state"])
         self.bus.put(
             self.bus.keys.report(self.agent),
@@ -213,16 +186,13 @@ class _Node:
 
     def _save(self, iteration: int, actor_state: dict) -> None:
         """This iteration's state (for a rewind) and, as agent_i.pt, the latest one."""
-        stem = f"agent_{self.agent}"
-        path = iteration_file(self.save_dir, stem, iteration, "pt")
-        tmp = path.with_suffix(".tmp")
-        torch.save(self.learner.state_dict(actor_state=actor_state), tmp)
-        os.replace(tmp, path)
-        latest = self.save_dir / f"{stem}.pt.tmp"
-        latest.unlink(missing_ok=True)
-        os.link(path, latest)
-        os.replace(latest, self.save_dir / f"{stem}.pt")
-        keep_latest(self.save_dir, stem, "pt")
+        state = self.learner.state_dict(actor_state=actor_state)
+        path = self.store.save(iteration, lambda tmp: torch.save(state, tmp))
+        latest = path.parent / f"{self.store.stem}.pt"
+        linking = latest.with_suffix(".pt.tmp")
+        linking.unlink(missing_ok=True)
+        os.link(path, linking)
+        os.replace(linking, latest)
 
 
 class _Inbox:

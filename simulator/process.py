@@ -9,22 +9,13 @@ group's states. After every rollout it reports the finished episodes.
 
 from __future__ import annotations
 
-import os
 import pickle
 import time
 from pathlib import Path
 
 import numpy as np
 
-from bus.control import (
-    START,
-    Position,
-    Rewind,
-    iteration_file,
-    keep_latest,
-    ready,
-    rewind_from,
-)
+from bus.control import START, IterationStore, Position, rewind_from, run_role
 from bus.keys import SIMULATOR
 from bus.schema import columns_problem, group_problem
 from bus.session import Bus
@@ -54,27 +45,30 @@ def run_simulator(
     for name in ("stop", "start", "rewind"):
         bus.subscribe(bus.keys.ctl(name))
     bus.declare_alive(SIMULATOR, 0)
-    while True:
-        try:
-            if position.iteration > 0:
-                _load(groups, save_dir, position.iteration)
-            bus.epoch = position.epoch
-            if position.epoch > 0:
-                bus.put(bus.keys.report(SIMULATOR), ready(position))
+    store = IterationStore(save_dir, SIM_STATE, "pkl", "simulator")
+
+    def start(position: Position):
+        envs = groups if position == START else _groups(cfg)
+        if position.iteration > 0:
+            states = pickle.loads(store.existing(position.iteration).read_bytes())
+            for env, state in zip(envs, states):
+                env.load_state(state)
+
+        def run() -> None:
             _wait_ctl(bus, "start", wait_start)
-            _simulate(bus, cfg, groups, position.iteration, save_dir)
+            _simulate(bus, cfg, envs, position.iteration, store)
             _wait_ctl(bus, "stop", cfg.train_timeout_s)
-            return
-        except Rewind as rewind:
-            print(f"simulator: {rewind}", flush=True)
-            position, groups = rewind.position, _groups(cfg)
+
+        return run
+
+    run_role(bus, "simulator", SIMULATOR, position, start)
 
 
 def _groups(cfg) -> list:
     return make_groups(cfg.task, cfg.num_envs, cfg.env_groups, cfg.cost_mode, cfg.episode_length)
 
 
-def _simulate(bus: Bus, cfg, groups: list, first: int, save_dir: Path | None) -> None:
+def _simulate(bus: Bus, cfg, groups: list, first: int, store: IterationStore) -> None:
     """The rollouts of iterations first + 1 .. the last, in lock-step with the nodes."""
     n, T = groups[0].n_agents, cfg.rollout_length
     total = cfg.iterations * T
@@ -101,8 +95,9 @@ def _simulate(bus: Bus, cfg, groups: list, first: int, save_dir: Path | None) ->
             for i in range(n):
                 costs[i] += result.episode_costs[i, done].tolist()
         if (seq + 1) % T == 0:
-            if save_dir is not None:
-                _save(groups, save_dir, (seq + 1) // T)
+            if store.directory is not None:  # the envs where a rewind to this iteration starts
+                state = pickle.dumps([e.get_state() for e in groups])
+                store.save((seq + 1) // T, lambda path, state=state: path.write_bytes(state))
             bus.put(
                 bus.keys.report(SIMULATOR),
                 {
@@ -122,26 +117,6 @@ def _simulate(bus: Bus, cfg, groups: list, first: int, save_dir: Path | None) ->
             returns, costs = [], [[] for _ in range(n)]
             for e in groups:
                 e.physics_s = 0.0
-
-
-def _save(groups: list, save_dir: Path, iteration: int) -> None:
-    """The envs at the end of this iteration's rollout: where a rewind to it starts."""
-    path = iteration_file(save_dir, SIM_STATE, iteration, "pkl")
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(pickle.dumps([e.get_state() for e in groups]))
-    os.replace(tmp, path)
-    keep_latest(save_dir, SIM_STATE, "pkl")
-
-
-def _load(groups: list, save_dir: Path | None, iteration: int) -> None:
-    path = None if save_dir is None else iteration_file(save_dir, SIM_STATE, iteration, "pkl")
-    if path is None or not path.is_file():
-        raise ValueError(
-            f"simulator: the run resumes at iteration {iteration}, but its env state "
-            f"({path or 'no --save-dir given'}) is missing; start it with the --save-dir it had"
-        )
-    for env, state in zip(groups, pickle.loads(path.read_bytes())):
-        env.load_state(state)
 
 
 def _action_check(sizes: list[int], last_seq: int, dim: int):
