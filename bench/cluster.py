@@ -28,9 +28,9 @@ import numpy as np
 from bench.physics import bench_task, machine
 from coordinator.cluster import free_endpoint
 from coordinator.config import load_config
+from coordinator.rundir import RESOURCES_FILE
 from coordinator.runners import start_run
 from coordinator.traffic import traffic_report
-from coordinator.zenoh_runner import RESOURCES_FILE
 from simulator.catalog import task_info
 
 TARGETS = {

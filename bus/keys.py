@@ -14,6 +14,55 @@ COORDINATOR = "coordinator"
 SIMULATOR = "sim"
 
 
+NODE = "node"
+
+
+@dataclass(frozen=True, order=True)
+class ProcessId:
+    """The simulator or one node: one type for its spellings. ``str()`` is how it signs
+    messages and names its liveliness token (``sim/0``, ``node/3``); ``name`` is how its
+    log, credentials and traffic rows are named (``sim``, ``node_3``); ``reporter`` is the
+    last chunk of its report key (``sim``, ``3``)."""
+
+    role: str
+    index: int = 0
+
+    @classmethod
+    def simulator(cls) -> ProcessId:
+        return cls(SIMULATOR, 0)
+
+    @classmethod
+    def node(cls, agent: int) -> ProcessId:
+        return cls(NODE, agent)
+
+    @classmethod
+    def everyone(cls, n_agents: int) -> list[ProcessId]:
+        """The processes of a run: the simulator, then one node per agent."""
+        return [cls.simulator()] + [cls.node(i) for i in range(n_agents)]
+
+    @classmethod
+    def from_token(cls, role: str, ident: str) -> ProcessId | None:
+        """The process of a liveliness token, None if the token is nobody's."""
+        if role not in (SIMULATOR, NODE) or not ident.isdigit():
+            return None
+        return cls(role, int(ident))
+
+    @classmethod
+    def from_reporter(cls, peer: str) -> ProcessId:
+        return cls.simulator() if peer == SIMULATOR else cls.node(int(peer))
+
+    def __str__(self) -> str:
+        return f"{self.role}/{self.index}"
+
+    @property
+    def name(self) -> str:
+        return SIMULATOR if self.role == SIMULATOR else f"{NODE}_{self.index}"
+
+    @property
+    def reporter(self) -> str:
+        return SIMULATOR if self.role == SIMULATOR else str(self.index)
+
+
 def run_id_from(name: str) -> str:
     """A run id usable as a key chunk, from a run directory name."""
     rid = re.sub(r"[^A-Za-z0-9_-]", "-", name).strip("-")

@@ -4,6 +4,7 @@ the reward/cost curve. A new run never writes into an existing run's directory."
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import tomllib
@@ -19,6 +20,16 @@ CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, CURVES_FILE = (
     "metrics.csv",
     "checkpoint.pt",
     "curves.png",
+)
+# a Zenoh run's files: every process's traffic counters per iteration (coordinator/ledger.py);
+# what the router's admin space says each node subscribed to; per process, cumulative: peak
+# RSS, CPU seconds and refused messages by reason; a --secure run's credentials and access
+# control
+TRAFFIC_FILE, SUBSCRIPTIONS_FILE, RESOURCES_FILE, SECURE_DIR = (
+    "traffic.csv",
+    "subscriptions.json",
+    "resources.json",
+    "secure",
 )
 # the non-deterministic columns (the last four from the Zenoh simulator only)
 TIMING_COLUMNS = (
@@ -176,6 +187,40 @@ class RunDir:
             self._writer = None
 
     # ---------------------------------------------------------------- checkpoints
+
+    # ---------------------------------------------------------------- a Zenoh run's files
+
+    @property
+    def secure_dir(self) -> Path:
+        return self.path / SECURE_DIR
+
+    def append_traffic(self, columns: list[str], rows: list[list]) -> None:
+        path = self.path / TRAFFIC_FILE
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(columns)
+            w.writerows(rows)
+
+    def read_traffic(self) -> list[dict]:
+        path = self.path / TRAFFIC_FILE
+        if not path.is_file():
+            return []
+        with path.open() as f:
+            return list(csv.DictReader(f))
+
+    def rewrite_traffic(self, columns: list[str], rows: list[dict]) -> None:
+        """Replace traffic.csv with ``rows`` (atomically)."""
+        tmp = (self.path / TRAFFIC_FILE).with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=columns, restval=1)
+            w.writeheader()
+            w.writerows(rows)
+        tmp.replace(self.path / TRAFFIC_FILE)
+
+    def write_json(self, name: str, data: dict) -> None:
+        (self.path / name).write_text(json.dumps(data, indent=2))
 
     def save_checkpoint(self, state: dict) -> None:
         tmp = self.path / (CHECKPOINT_FILE + ".tmp")

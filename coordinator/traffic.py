@@ -14,8 +14,8 @@ import csv
 from collections import defaultdict
 from pathlib import Path
 
-from coordinator.rundir import load_run_config
-from coordinator.zenoh_runner import TRAFFIC_FILE
+from bus.keys import ProcessId
+from coordinator.rundir import TRAFFIC_FILE, load_run_config
 
 
 def traffic_report(run_dir: str | Path) -> dict:
@@ -45,7 +45,7 @@ def traffic_report(run_dir: str | Path) -> dict:
             totals[key][2] += int(r.get("array_bytes") or 0)
     agents = []
     for i in range(task.n_agents):
-        proc = f"node_{i}"
+        proc = ProcessId.node(i).name
         hood = topology.neighbourhoods[i]
 
         def get(direction: str, kind: str, proc: str = proc) -> list[int]:

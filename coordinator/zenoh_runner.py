@@ -4,40 +4,23 @@ gathers metrics and traffic. Same base loop as the in-process runner."""
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 import threading
 import time
 
 from bus.control import START, Position
-from bus.keys import COORDINATOR, SIMULATOR, KeySpace, run_id_from
+from bus.keys import COORDINATOR, SIMULATOR, KeySpace, ProcessId, run_id_from
 from bus.schema import token_check
 from bus.session import Bus, endpoint_of
 from bus.traffic import cpu_seconds, peak_rss_mb
 from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
-from coordinator.rundir import RunDir
+from coordinator.ledger import COLUMNS as TRAFFIC_COLUMNS
+from coordinator.ledger import TrafficLedger
+from coordinator.rundir import RESOURCES_FILE, SUBSCRIPTIONS_FILE, RunDir
 from coordinator.trainer import BaseRunner, episode_stats, train_stats
 from deploy import netns, security
-
-TRAFFIC_FILE = "traffic.csv"
-TRAFFIC_COLUMNS = [
-    "iteration",
-    "process",
-    "direction",
-    "kind",
-    "peer",
-    "messages",
-    "bytes",
-    "array_bytes",
-    "starts",  # cluster starts so far: 1, plus one per resume (each re-sends the first state)
-]
-SUBSCRIPTIONS_FILE = "subscriptions.json"
-# per process, cumulative: peak RSS, CPU seconds, and messages refused (by reason)
-RESOURCES_FILE = "resources.json"
-SECURE_DIR = "secure"  # credentials and the router's access control of a --secure run
-
 
 SIM_REPORT_FIELDS = ("returns", "costs", "traffic")
 NODE_REPORT_FIELDS = ("stats", "zid", "traffic")
@@ -96,8 +79,8 @@ class ZenohRunner(BaseRunner):
         self.position = START  # recovery epoch and the iteration every process starts after
         self.restarts = 0
         self.bus.serve(self.keys.ctl("position"), lambda: self.position.to_bytes())
-        self.alive: set[str] = set()
-        self.lost: list[str] = []
+        self.alive: set[ProcessId] = set()
+        self.lost: list[ProcessId] = []
         self._alive_lock = threading.Lock()
         self.bus.watch_alive(self._on_alive)
         n = self.task.n_agents
@@ -115,18 +98,13 @@ class ZenohRunner(BaseRunner):
         self.started = False
         self.node_zids: dict[int, str] = {}
         self._stash: list[tuple[str, str, dict]] = []
-        # traffic counters are cumulative over the run: a process's own counters start at
-        # zero when it starts, so what it counted in earlier lives (before a resume or a
-        # restart) is carried here, per process and (direction, kind, peer)
-        self.starts = 1
-        self._carried: dict[str, dict[tuple, list[int]]] = {}
-        self._totals: dict[int, dict[str, dict[tuple, list[int]]]] = {}
+        self.ledger = TrafficLedger()
 
     # -------------------------------------------------------------- processes
 
     @property
     def secure_dir(self):
-        return self.run_dir.path / SECURE_DIR
+        return self.run_dir.secure_dir
 
     def _secure_router(self) -> dict:
         """Credentials for every process and the router's access control, from the graph
@@ -156,46 +134,20 @@ class ZenohRunner(BaseRunner):
         return ["--credentials", str(self.secure_dir / f"{name}.json")]
 
     @property
-    def expected(self) -> list[str]:
-        return [f"{SIMULATOR}/0"] + [f"node/{i}" for i in range(self.task.n_agents)]
+    def expected(self) -> list[ProcessId]:
+        return ProcessId.everyone(self.task.n_agents)
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
-        name = f"{role}/{ident}"
+        process = ProcessId.from_token(role, ident)
+        if process is None:
+            return  # a token of nobody in this run
         with self._alive_lock:
             if alive:
-                self.alive.add(name)
+                self.alive.add(process)
             else:
-                self.alive.discard(name)
+                self.alive.discard(process)
                 if self.started:
-                    self.lost.append(name)
-
-    def launch_local(self) -> None:
-        """Start the simulator and every node as child processes (the local cluster)."""
-        self.cluster = LocalCluster(self.run_dir.path / "logs")
-        common = ["--connect", self.endpoint, "--run", self.keys.run]
-        sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
-        sim_dir.mkdir(exist_ok=True)
-        nodes.mkdir(exist_ok=True)
-        self.cluster.spawn(
-            "sim",
-            ["sim", *common, "--save-dir", str(sim_dir), *self.credentials_args("sim")],
-            wrap=self._wrap("sim"),
-        )
-        for i in range(self.task.n_agents):
-            self.cluster.spawn(
-                f"node_{i}",
-                [
-                    "node",
-                    "--agent",
-                    str(i),
-                    *common,
-                    "--save-dir",
-                    str(nodes),
-                    *self.credentials_args(f"node_{i}"),
-                ],
-                nice=self.cfg.node_niceness,
-                wrap=self._wrap(f"node_{i}"),
-            )
+                    self.lost.append(process)
 
     def wait_for_processes(self) -> None:
         deadline = time.monotonic() + self.cfg.startup_timeout_s
@@ -207,7 +159,7 @@ class ZenohRunner(BaseRunner):
                 break
             if time.monotonic() > deadline:
                 names = ", ".join(
-                    f"{m} (liveliness key {self.keys.alive(*m.split('/'))})" for m in missing
+                    f"{m} (liveliness key {self.keys.alive(m.role, m.index)})" for m in missing
                 )
                 raise TimeoutError(
                     f"coordinator: {names} never appeared within {self.cfg.startup_timeout_s:.0f} s"
@@ -234,7 +186,7 @@ class ZenohRunner(BaseRunner):
         with self._alive_lock:
             if self.lost:
                 raise ProcessLost(
-                    f"coordinator: lost {', '.join(self.lost)} (its liveliness "
+                    f"coordinator: lost {', '.join(map(str, self.lost))} (its liveliness "
                     "token vanished: the process died or hung)"
                 )
 
@@ -279,25 +231,40 @@ class ZenohRunner(BaseRunner):
             self.keys.ctl("rewind"),
             {"epoch": self.position.epoch, "iteration": self.position.iteration},
         )
-        for name in names:
-            role, ident = name.split("/")
-            proc = "sim" if role == SIMULATOR else f"node_{ident}"
-            self._carried[proc] = dict(self._totals.get(self.iteration, {}).get(proc, {}))
+        for process in names:
+            self.ledger.restarted(process.name, self.iteration)
             if self.cluster is not None:
-                self.cluster.restart(proc)
+                self.cluster.restart(process.name)
         waiting = set(self.expected)
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         while waiting:
             left = deadline - time.monotonic()
-            _, peer, _ = self._wait(
-                lambda kind, peer, m: (
-                    kind == "report" and m.get("ready") and m["epoch"] == self.position.epoch
-                ),
-                f"ready from {', '.join(sorted(waiting))} (epoch {self.position.epoch})",
+            _, peer, _ = self._wait_for(
+                "report",
+                None,
+                f"ready from {', '.join(map(str, sorted(waiting)))} (epoch {self.position.epoch})",
                 max(left, 0.0),
+                ready=True,
+                epoch=self.position.epoch,
             )
-            waiting.discard(f"{SIMULATOR}/0" if peer == SIMULATOR else f"node/{peer}")
+            waiting.discard(ProcessId.from_reporter(peer))
         self.bus.put(self.keys.ctl("start"), {"run": self.keys.run, "epoch": self.position.epoch})
+
+    def _wait_for(
+        self, kind: str, peer: str | None, what: str, timeout: float, **fields
+    ) -> tuple[str, str, dict]:
+        """The next message of ``kind`` from ``peer`` (None: anyone) whose ``fields`` have
+        the given values; others are kept for later waits. ``what`` names it in the
+        timeout's error."""
+
+        def want(k: str, p: str, m: dict) -> bool:
+            return (
+                k == kind
+                and (peer is None or p == peer)
+                and all(m.get(f) == v for f, v in fields.items())
+            )
+
+        return self._wait(want, what, timeout)
 
     def _wait(self, want, what: str, timeout: float) -> tuple[str, str, dict]:
         """Next message satisfying ``want``; others are kept for later waits."""
@@ -322,14 +289,11 @@ class ZenohRunner(BaseRunner):
     def collect(self) -> dict:
         k = self.iteration + 1
         timeout = self.cfg.train_timeout_s + self.cfg.rollout_length * self.cfg.step_timeout_s
-        _, _, report = self._wait(
-            lambda kind, peer, m: (
-                kind == "report" and peer == SIMULATOR and m.get("iteration") == k
-            ),
-            f"rollout report {k} from the simulator",
-            timeout,
+        _, _, report = self._wait_for(
+            "report", SIMULATOR, f"rollout report {k} from the simulator", timeout, iteration=k
         )
-        self._traffic = {SIMULATOR: report["traffic"]}
+        self.ledger.begin()
+        self.ledger.record(SIMULATOR, report["traffic"])
         self._peak_rss = {SIMULATOR: report.get("peak_rss_mb")}
         self._cpu = {SIMULATOR: report.get("cpu_s")}
         self._refused = {SIMULATOR: report.get("refused", {})}
@@ -343,101 +307,47 @@ class ZenohRunner(BaseRunner):
             {"iteration": k, "order": order, "position": 0, "factor": None},
         )
         timeout = self.cfg.train_timeout_s
-        self._wait(
-            lambda kind, peer, m: (
-                kind == "token" and peer == COORDINATOR and m.get("iteration") == k
-            ),
-            f"the update token of iteration {k} back",
-            timeout,
-        )
+        what = f"the update token of iteration {k} back"
+        self._wait_for("token", COORDINATOR, what, timeout, iteration=k)
         per_agent = {}
         for i in range(n):
-            _, _, report = self._wait(
-                lambda kind, peer, m, i=i: (
-                    kind == "report" and peer == str(i) and m.get("iteration") == k
-                ),
-                f"iteration {k} report of node {i}",
-                timeout,
+            node = ProcessId.node(i)
+            _, _, report = self._wait_for(
+                "report", node.reporter, f"iteration {k} report of node {i}", timeout, iteration=k
             )
             per_agent[i] = report["stats"]
             self.node_zids[i] = report["zid"]
-            self._traffic[f"node_{i}"] = report["traffic"]
-            self._peak_rss[f"node_{i}"] = report.get("peak_rss_mb")
-            self._cpu[f"node_{i}"] = report.get("cpu_s")
-            self._refused[f"node_{i}"] = report.get("refused", {})
-        self._traffic[COORDINATOR] = self.bus.traffic.snapshot()
+            self.ledger.record(node.name, report["traffic"])
+            self._peak_rss[node.name] = report.get("peak_rss_mb")
+            self._cpu[node.name] = report.get("cpu_s")
+            self._refused[node.name] = report.get("refused", {})
+        self.ledger.record(COORDINATOR, self.bus.traffic.snapshot())
         self._peak_rss[COORDINATOR] = peak_rss_mb()
         self._cpu[COORDINATOR] = cpu_seconds()
         self._refused[COORDINATOR] = dict(self.bus.guard.refused)
-        self._write_traffic(k)
-        (self.run_dir.path / RESOURCES_FILE).write_text(
-            json.dumps(
-                {
-                    "iteration": k,
-                    "peak_rss_mb": self._peak_rss,
-                    "cpu_s": self._cpu,
-                    "refused": self._refused,
-                },
-                indent=2,
-            )
-        )
+        self.run_dir.append_traffic(TRAFFIC_COLUMNS, self.ledger.close_iteration(k))
+        resources = {"peak_rss_mb": self._peak_rss, "cpu_s": self._cpu, "refused": self._refused}
+        self.run_dir.write_json(RESOURCES_FILE, {"iteration": k, **resources})
         if k == 1:
             self._write_subscriptions()
         return train_stats(order, per_agent)
 
-    def _write_traffic(self, iteration: int) -> None:
-        totals: dict[str, dict[tuple, list[int]]] = {}
-        for proc, rows in self._traffic.items():
-            merged = {key: list(v) for key, v in self._carried.get(proc, {}).items()}
-            for direction, kind, peer, *counts in rows:
-                total = merged.setdefault((direction, kind, peer), [0, 0, 0])
-                for k, count in enumerate(counts):
-                    total[k] += count
-            totals[proc] = merged
-        self._totals = {k: v for k, v in self._totals.items() if k >= iteration - 2}
-        self._totals[iteration] = totals
-        path = self.run_dir.path / TRAFFIC_FILE
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.writer(f)
-            if new:
-                w.writerow(TRAFFIC_COLUMNS)
-            for proc, merged in totals.items():
-                for key in sorted(merged):
-                    w.writerow([iteration, proc, *key, *merged[key], self.starts])
-
     def _resume_traffic(self) -> None:
-        """A resumed run: carry every process's counters at the checkpoint's iteration and
-        drop the rows of iterations after it (work a crash did not save)."""
-        path = self.run_dir.path / TRAFFIC_FILE
-        if not path.is_file():
-            return
-        with path.open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= self.iteration]
-        at = [r for r in rows if int(r["iteration"]) == self.iteration]
-        for r in at:
-            counts = [int(r["messages"]), int(r["bytes"]), int(r.get("array_bytes") or 0)]
-            self._carried.setdefault(r["process"], {})[(r["direction"], r["kind"], r["peer"])] = (
-                counts
-            )
-        self.starts = max((int(r.get("starts") or 1) for r in at), default=0) + 1
-        tmp = path.with_suffix(".tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=TRAFFIC_COLUMNS, restval=1)
-            w.writeheader()
-            w.writerows(rows)
-        tmp.replace(path)
+        """A resumed run: the ledger carries every process's counters at the checkpoint's
+        iteration, and the rows of later iterations (work a crash did not save) go."""
+        rows = self.run_dir.read_traffic()
+        if rows:
+            self.run_dir.rewrite_traffic(TRAFFIC_COLUMNS, self.ledger.resume(rows, self.iteration))
 
     def _write_subscriptions(self) -> None:
         """What the router itself says each node subscribed to (its admin space)."""
         by_zid = {z: i for i, z in self.node_zids.items()}
-        subs: dict[str, list[str]] = {f"node_{i}": [] for i in self.node_zids}
+        subs: dict[str, list[str]] = {ProcessId.node(i).name: [] for i in self.node_zids}
         for key, clients in self.bus.admin_subscribers().items():
             for zid in clients:
                 if zid in by_zid:
-                    subs[f"node_{by_zid[zid]}"].append(key)
-        out = {k: sorted(v) for k, v in subs.items()}
-        (self.run_dir.path / SUBSCRIPTIONS_FILE).write_text(json.dumps(out, indent=2))
+                    subs[ProcessId.node(by_zid[zid]).name].append(key)
+        self.run_dir.write_json(SUBSCRIPTIONS_FILE, {k: sorted(v) for k, v in subs.items()})
 
     def runner_state(self) -> dict:
         return {"node_zids": dict(self.node_zids)}  # learners checkpoint in their own process
@@ -481,3 +391,20 @@ class LocalClusterRunner(ZenohRunner):
             self.shutdown()
             raise
         return super().run(progress)
+
+    def launch_local(self) -> None:
+        """Start the simulator and every node as child processes (the local cluster)."""
+        self.cluster = LocalCluster(self.run_dir.path / "logs")
+        common = ["--connect", self.endpoint, "--run", self.keys.run]
+        sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
+        sim_dir.mkdir(exist_ok=True)
+        nodes.mkdir(exist_ok=True)
+        for process in self.expected:
+            name = process.name
+            if process.role == SIMULATOR:
+                args, nice = ["sim", *common, "--save-dir", str(sim_dir)], 0
+            else:
+                args = ["node", "--agent", str(process.index), *common, "--save-dir", str(nodes)]
+                nice = self.cfg.node_niceness
+            args += self.credentials_args(name)
+            self.cluster.spawn(name, args, nice=nice, wrap=self._wrap(name))

@@ -20,7 +20,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-from bus.keys import COORDINATOR, SIMULATOR, KeySpace
+from bus.keys import COORDINATOR, SIMULATOR, KeySpace, ProcessId
 
 MODES = ("off", "usrpwd", "mtls")
 CA = "ca"
@@ -30,7 +30,7 @@ DICTIONARY = "users.txt"
 
 def process_names(n_agents: int) -> list[str]:
     """The processes that connect to the router: the simulator and one node per agent."""
-    return [SIMULATOR] + [f"node_{i}" for i in range(n_agents)]
+    return [p.name for p in ProcessId.everyone(n_agents)]
 
 
 @dataclass(frozen=True)
