@@ -87,7 +87,7 @@ def from_wire(kind: str, value) -> dict:
 # per field: (dtype, rank) for an array, or a type name ("int": a non-negative integer;
 # "number" and "bool" are scalars; "list", "map", "str" containers whose insides the
 # receiving process checks)
-_FIELDS: dict[str, dict[str, tuple[str, int] | str]] = {
+_FIELDS: dict[str, dict[str, tuple[str | tuple[str, ...], int] | str]] = {
     "state": {
         "seq": "int",
         "group": "int",
@@ -98,7 +98,8 @@ _FIELDS: dict[str, dict[str, tuple[str, int] | str]] = {
         "done": ("bool", 1),
         "final": ("float32", 2),
     },
-    "action": {"seq": "int", "group": "int", "action": ("float32", 2)},
+    # float32 for Box action spaces, int64 for Discrete ones
+    "action": {"seq": "int", "group": "int", "action": (("float32", "int64"), 2)},
     # factor M over the T·B samples; absent or nil for the first agent (M = 1)
     "token": {"iteration": "int", "order": "list", "position": "int", "factor": ("float64", 1)},
     "report": {
@@ -150,12 +151,17 @@ def validate(kind: str, message: dict) -> str | None:
             if problem:
                 return problem
             continue
-        dtype, rank = want
-        if not isinstance(value, np.ndarray) or value.dtype != dtype or value.ndim != rank:
+        dtypes, rank = want
+        dtypes = (dtypes,) if isinstance(dtypes, str) else dtypes
+        if (
+            not isinstance(value, np.ndarray)
+            or value.dtype.name not in dtypes
+            or value.ndim != rank
+        ):
             got = (
                 f"{value.dtype} rank {value.ndim}" if isinstance(value, np.ndarray) else type(value)
             )
-            return f"{name} must be a {dtype} array of rank {rank}, not {got}"
+            return f"{name} must be a {' or '.join(dtypes)} array of rank {rank}, not {got}"
         if kind in POSITIONAL:
             if rows is None:
                 rows = len(value)

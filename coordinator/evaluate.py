@@ -13,7 +13,7 @@ import torch
 
 from coordinator.config import ConfigError, RunConfig
 from coordinator.rundir import CHECKPOINT_FILE, CONFIG_FILE, load_run_config
-from node.learner import GaussianActor
+from node.actors import Actor, make_actor
 from simulator.catalog import Topology
 from simulator.env import VecEnv
 from simulator.tasks import TASK_VERSION
@@ -31,7 +31,7 @@ CAMERA_DISTANCE = 6.0
 class Policies:
     cfg: RunConfig
     topology: Topology
-    actors: list[GaussianActor]
+    actors: list[Actor]
     task_version: int  # the one the policies were trained on
 
     @property
@@ -50,7 +50,7 @@ def load_policies(run_dir: str | Path) -> Policies:
     states = _learner_states(run_dir, cfg, topology.task.n_agents)
     actors = []
     for i, state in enumerate(states):
-        actor = GaussianActor(topology.input_dim(i), topology.action_dims[i], cfg.learner_config())
+        actor = make_actor(topology.action_spaces[i], topology.input_dim(i), cfg.learner_config())
         actor.load_state_dict(state["actor"])
         actors.append(actor.eval())
     return Policies(cfg, topology, actors, task_version)
@@ -125,10 +125,8 @@ def _act(pol: Policies, states: list[np.ndarray], stochastic: bool, gen) -> list
     actions = []
     for i, actor in enumerate(pol.actors):
         x = torch.from_numpy(pol.topology.inputs(states, i))
-        mean = actor.mean(x)
-        if stochastic:
-            mean = mean + torch.exp(actor.log_std()) * torch.randn(mean.shape, generator=gen)
-        actions.append(mean.numpy())
+        action = actor.sample(x, gen)[0] if stochastic else actor.mode(x)
+        actions.append(action.numpy())
     return actions
 
 

@@ -7,73 +7,17 @@ The κ-hop input of agent i is the concatenation s_j for j in N_i^κ in ascendin
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
+from node.actors import make_actor, mlp
 from node.algo import LagrangeMultiplier, RunningNorm, gae
 from node.config import LearnerConfig
 from node.update import Batch, make_update_rule
-
-
-def _linear(inp: int, out: int, gain: float) -> nn.Linear:
-    layer = nn.Linear(inp, out)
-    nn.init.orthogonal_(layer.weight, gain=gain)
-    nn.init.zeros_(layer.bias)
-    return layer
-
-
-def _mlp(inp: int, hidden: int, out: int, head_gain: float) -> nn.Sequential:
-    """The reference network (MAPPO's MLPBase with layer_N = 1): LayerNorm on the input, two
-    hidden layers Linear → ReLU → LayerNorm with orthogonal weights of gain √2, zero biases,
-    and an orthogonal head of gain ``head_gain`` (0.01 for the action mean, 1 for values)."""
-    relu_gain = nn.init.calculate_gain("relu")
-    return nn.Sequential(
-        nn.LayerNorm(inp),
-        _linear(inp, hidden, relu_gain),
-        nn.ReLU(),
-        nn.LayerNorm(hidden),
-        _linear(hidden, hidden, relu_gain),
-        nn.ReLU(),
-        nn.LayerNorm(hidden),
-        _linear(hidden, out, head_gain),
-    )
-
-
-class GaussianActor(nn.Module):
-    """Diagonal Gaussian policy; std = y_coef · sigmoid(param / x_coef) (HARL's form).
-
-    The log-density and entropy are written out rather than built through
-    ``torch.distributions``: the update runs 200 minibatches per iteration on tiny tensors,
-    where per-op overhead is the cost."""
-
-    def __init__(self, inp: int, act: int, cfg: LearnerConfig):
-        super().__init__()
-        self.mean = _mlp(inp, cfg.hidden, act, head_gain=0.01)
-        self.std_param = nn.Parameter(torch.full((act,), cfg.std_x_coef))
-        self.x_coef, self.y_coef = cfg.std_x_coef, cfg.std_y_coef
-
-    def log_std(self) -> torch.Tensor:
-        return torch.log(self.y_coef * torch.sigmoid(self.std_param / self.x_coef))
-
-    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Summed over action dimensions: log π(a | s) per sample."""
-        return gaussian_log_prob(self.mean(obs), self.log_std(), actions)
-
-    def entropy(self) -> torch.Tensor:
-        """Entropy of the Gaussian (the same for every state)."""
-        return (self.log_std() + 0.5 + _HALF_LOG_2PI).sum()
-
-
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
-
-
-def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    z = (x - mean) * torch.exp(-log_std)
-    return (-0.5 * z.square() - log_std).sum(-1) - _HALF_LOG_2PI * x.shape[-1]
+from simulator.interface import ActionSpace, Box, Discrete
 
 
 @dataclass
@@ -132,7 +76,7 @@ def make_learner(run, topology, agent: int) -> Learner:
     return Learner(
         agent,
         topology.input_dim(agent),
-        topology.action_dims[agent],
+        topology.action_spaces[agent],
         run.learner_config(),
         seed=run.seed * 10_000 + agent,
         rollout_steps=run.rollout_length,
@@ -146,7 +90,7 @@ class Learner:
         self,
         agent: int,
         obs_dim: int,
-        act_dim: int,
+        action_space: ActionSpace | int,
         cfg: LearnerConfig,
         seed: int,
         rollout_steps: int,
@@ -156,11 +100,12 @@ class Learner:
         cfg.validate()
         self.episode_length = episode_length
         self.agent, self.cfg = agent, cfg
+        act_dim = action_space.dim if isinstance(action_space, Box | Discrete) else action_space
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.manual_seed(seed)
-        self.actor = GaussianActor(obs_dim, act_dim, cfg)
-        self.critic = _mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
-        self.cost_critic = _mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
+        self.actor = make_actor(action_space, obs_dim, cfg)
+        self.critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
+        self.cost_critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
         # fused Adam: one kernel per step instead of a dozen ops per parameter
         self.actor_opt = torch.optim.Adam(
             self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5, fused=True
@@ -195,10 +140,8 @@ class Learner:
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Sample actions for a batch of κ-hop inputs (one group of copies)."""
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
-        mean, log_std = self.actor.mean(x), self.actor.log_std()
-        noise = torch.randn(mean.shape, generator=self.generator)
-        action = mean + torch.exp(log_std) * noise
-        return action.numpy(), gaussian_log_prob(mean, log_std, action).numpy()
+        action, logp = self.actor.sample(x, self.generator)
+        return action.numpy(), logp.numpy()
 
     def record(
         self, obs, actions, logp, reward, cost, terminated, done, final_obs, copies=slice(None)

@@ -83,7 +83,7 @@ class PPOClip:
             ratio = torch.exp(logp - batch.logp[idx])
             advantage = self.advantage(adv_r[idx], adv_c[idx], lagrange)
             surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
-            entropy = actor.entropy()
+            entropy = actor.entropy(batch.obs[idx])
             loss = -surrogate - cfg.entropy_coef * entropy
             optimiser.zero_grad()
             loss.backward()

@@ -8,16 +8,23 @@ from functools import cache
 
 import numpy as np
 
-from simulator.env import VecEnv
+from simulator.env import MujocoVecEnv
 from simulator.graph import AgentGraph, make_graph
+from simulator.interface import ActionSpace
 from simulator.tasks import TaskSpec, make_task, task_names
+
+
+@cache
+def _probe(name: str) -> MujocoVecEnv:
+    """One copy of a task, for its dims and spaces (never stepped)."""
+    return MujocoVecEnv(make_task(name), num_envs=1)
 
 
 @cache
 def task_info(name: str) -> dict:
     """Agents, per-agent state and action dims, dt, cost and termination of one task."""
     task = make_task(name)
-    env = VecEnv(task, num_envs=1)
+    env = _probe(name)
     return {
         "name": task.name,
         "family": task.family,
@@ -46,7 +53,11 @@ class Topology:
     kappa: int
     neighbourhoods: tuple[tuple[int, ...], ...]
     state_dims: tuple[int, ...]
-    action_dims: tuple[int, ...]
+    action_spaces: tuple[ActionSpace, ...]
+
+    @property
+    def action_dims(self) -> tuple[int, ...]:
+        return tuple(space.dim for space in self.action_spaces)
 
     def input_dim(self, agent: int) -> int:
         return sum(self.state_dims[j] for j in self.neighbourhoods[agent])
@@ -62,14 +73,14 @@ def make_topology(task_name: str, graph_kind: str, kappa: int | None) -> Topolog
     task = make_task(task_name)
     graph = make_graph(task, graph_kind)
     kappa = graph.diameter if kappa is None else kappa
-    info = task_info(task_name)
+    env = _probe(task_name)
     return Topology(
         task,
         graph,
         kappa,
         tuple(graph.neighbourhoods(kappa)),
-        tuple(info["state_dims"]),
-        tuple(info["action_dims"]),
+        tuple(env.state_dims),
+        tuple(env.action_spaces),
     )
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from simulator.interface import Box, StepResult
 from simulator.readout import BODY_FEATURES, Reader, Snapshot
 from simulator.tasks import TaskSpec, make_task
 
@@ -23,27 +24,6 @@ COST_MODES = ("team", "local")
 
 class ActionError(ValueError):
     """An action that the simulator refuses (wrong shape, not finite, unknown agent)."""
-
-
-@dataclass
-class StepResult:
-    """One control step of B copies. Where ``done`` (terminated | truncated) is set, the copy
-    was reset: ``states`` hold the new episode's first state, ``final_states`` the last state
-    of the old one, and the ``episode_*`` arrays that episode's totals."""
-
-    states: list[np.ndarray]  # n x [B, d_i] float32
-    reward: np.ndarray  # [B]
-    costs: np.ndarray  # [n, B]
-    terminated: np.ndarray  # [B] bool
-    truncated: np.ndarray  # [B] bool
-    final_states: list[np.ndarray]  # n x [B, d_i]
-    episode_return: np.ndarray  # [B]
-    episode_costs: np.ndarray  # [n, B]
-    episode_length: np.ndarray  # [B]
-
-    @property
-    def done(self) -> np.ndarray:
-        return self.terminated | self.truncated
 
 
 @dataclass(frozen=True)
@@ -58,7 +38,9 @@ class StateLayout:
         return [len(c) for c in self.columns]
 
 
-class VecEnv:
+class MujocoVecEnv:
+    """The MuJoCo implementation of the environment seam (simulator.interface)."""
+
     def __init__(
         self,
         task: TaskSpec | str,
@@ -155,6 +137,10 @@ class VecEnv:
             columns.append(np.array(cols))
             names.append(labels)
         return StateLayout(columns, names)
+
+    @property
+    def action_spaces(self) -> list[Box]:
+        return [Box(r[:, 0].copy(), r[:, 1].copy()) for r in self.ctrl_range]
 
     # ------------------------------------------------------------------ API
 
@@ -367,6 +353,9 @@ def bomb_drive(time_s: np.ndarray) -> np.ndarray:
     return 0.02 * np.sin(time_s / 3) ** 2 - 0.004
 
 
+VecEnv = MujocoVecEnv  # the name the Python API and earlier code use
+
+
 def group_slices(num_envs: int, groups: int) -> list[slice]:
     """Split B copies into ``groups`` contiguous groups (sizes differ by at most one)."""
     if not 1 <= groups <= num_envs:
@@ -383,12 +372,12 @@ def make_groups(
     groups: int,
     cost_mode: str = "team",
     episode_length: int | None = None,
-) -> list[VecEnv]:
+) -> list[MujocoVecEnv]:
     """B copies as ``groups`` VecEnvs, stepped one after another so that one group's physics
     runs while the learners act on another (two groups in flight). Copy b has the same seed
     and physics whatever the grouping."""
     return [
-        VecEnv(task, s.stop - s.start, cost_mode, episode_length, first_copy=s.start)
+        MujocoVecEnv(task, s.stop - s.start, cost_mode, episode_length, first_copy=s.start)
         for s in group_slices(num_envs, groups)
     ]
 

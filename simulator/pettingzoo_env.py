@@ -11,6 +11,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from simulator.env import VecEnv
+from simulator.interface import Box, Discrete
 from simulator.tasks import TaskSpec
 
 
@@ -26,8 +27,7 @@ class SafeParallelEnv(ParallelEnv):
             for a, d in zip(self.possible_agents, self.vec.state_dims)
         }
         self.action_spaces = {
-            a: spaces.Box(r[:, 0].astype(np.float32), r[:, 1].astype(np.float32), dtype=np.float32)
-            for a, r in zip(self.possible_agents, self.vec.ctrl_range)
+            a: _gym_space(s) for a, s in zip(self.possible_agents, self.vec.action_spaces)
         }
         self._seed_rng = np.random.default_rng()
 
@@ -65,3 +65,9 @@ class SafeParallelEnv(ParallelEnv):
 
     def _obs(self, states: list[np.ndarray]) -> dict[str, np.ndarray]:
         return {a: s[0] for a, s in zip(self.possible_agents, states)}
+
+
+def _gym_space(space: Box | Discrete) -> spaces.Space:
+    if isinstance(space, Discrete):
+        return spaces.Discrete(space.n)
+    return spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)

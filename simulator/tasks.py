@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from functools import cache
 
 from simulator import models
+from simulator.readout import BODY_FEATURES
 from simulator.safety import BombCost, CostModel, Termination, VelocityCost, WallCost
 
 EPISODE_LENGTH = 1000
@@ -77,6 +78,20 @@ class TaskSpec:
     @property
     def n_agents(self) -> int:
         return len(self.agents)
+
+    @property
+    def state_dims(self) -> list[int]:
+        """Agent i's local state size, from the spec alone (no model is built): 11 numbers
+        per body it sees, qpos and qvel of its joints, its cost units' features."""
+        features = len(self.cost.feature_names)
+        return [
+            BODY_FEATURES * len(a.bodies) + 2 * len(a.joints) + features * len(a.cost_units)
+            for a in self.agents
+        ]
+
+    @property
+    def action_dims(self) -> list[int]:
+        return [len(a.joints) for a in self.agents]
 
 
 class TaskError(ValueError):

@@ -103,3 +103,44 @@ def test_a_fresh_policy_acts_like_a_mean_zero_gaussian_on_manyagent_ant():
     zero_mean = episode_return(lambda s: [sigma * g.standard_normal((4, 4)) for _ in range(6)])
     assert np.mean(means) < 0.01  # PyTorch's default head: about 0.13
     assert abs(fresh_return - zero_mean) < 0.1 * abs(zero_mean), (fresh_return, zero_mean)
+
+
+def test_the_learner_picks_its_actor_from_the_action_space():
+    from node.actors import CategoricalActor, GaussianActor, make_actor
+    from simulator.env import MujocoVecEnv
+    from simulator.interface import Box, Discrete
+
+    cfg = LearnerConfig()
+    env = MujocoVecEnv("halfcheetah_2x3", num_envs=1)
+    assert env.action_spaces[0] == Box(-np.ones(3), np.ones(3))
+    assert isinstance(make_actor(env.action_spaces[0], OBS, cfg), GaussianActor)
+    assert isinstance(make_actor(Discrete(5), OBS, cfg), CategoricalActor)
+
+
+def test_a_discrete_learner_acts_with_integers_and_updates():
+    from simulator.interface import Discrete
+
+    cfg = LearnerConfig(minibatches=4)
+    learner = Learner(0, OBS, Discrete(3), cfg, 0, T, B, episode_length=10)
+    g = np.random.default_rng(0)
+    obs = g.standard_normal((B, OBS)).astype(np.float32)
+    for _ in range(T):
+        action, logp = learner.act(obs)
+        assert action.dtype == np.int64 and action.shape == (B, 1)
+        assert set(action.ravel()) <= {0, 1, 2} and np.all(logp <= 0)
+        nxt = g.standard_normal((B, OBS)).astype(np.float32)
+        zeros = np.zeros(B)
+        learner.record(obs, action, logp, g.standard_normal(B), zeros, zeros, zeros, nxt)
+        obs = nxt
+    learner.prepare(obs)
+    ratio, stats = learner.update_actor(None)
+    assert ratio.shape == (T * B,) and np.isfinite(ratio).all()
+    assert 0 < stats["entropy"] <= np.log(3) + 1e-6  # a categorical's entropy, per state
+    # the first minibatch's ratios start at 1: log_prob agrees with what act() returned
+    again = Learner(0, OBS, Discrete(3), cfg, 0, T, B, episode_length=10)
+    a, lp = again.act(learner.buffer.data.obs[0])
+    with torch.no_grad():
+        lp2 = again.actor.log_prob(
+            torch.from_numpy(learner.buffer.data.obs[0]), torch.from_numpy(a)
+        )
+    np.testing.assert_allclose(lp, lp2.numpy(), rtol=1e-6)

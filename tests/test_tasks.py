@@ -63,3 +63,9 @@ def test_manyagent_ant_takes_any_nxm():
 def test_unregistered_config_of_a_fixed_family_is_refused():
     with pytest.raises(TaskError, match="ant has configs 2x4, 4x2, 8x1"):
         make_task("ant_3x3")
+
+
+@pytest.mark.parametrize("name", task_names() + ["manyagent_ant_5x2"])
+def test_a_task_spec_knows_its_dims_without_building_the_env(name):
+    task, env = make_task(name), VecEnv(name, num_envs=1)
+    assert (task.state_dims, task.action_dims) == (env.state_dims, env.action_dims)

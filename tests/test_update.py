@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
+from node.actors import GaussianActor
 from node.algo import LagrangeMultiplier
 from node.config import UPDATE_RULE_NAMES, LearnerConfig
-from node.learner import GaussianActor
 from node.update import UPDATE_RULES, Batch, PPOClip, PPOLagrangian, make_update_rule
 
 N, OBS, ACT = 64, 5, 2

@@ -1,0 +1,114 @@
+"""The policies: a diagonal Gaussian for Box actions and a categorical one for Discrete
+actions, both on the reference network. The learner picks one from the agent's action
+space (``make_actor``); the update rules use only ``log_prob`` and ``entropy``."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from node.config import LearnerConfig
+from simulator.interface import ActionSpace, Box, Discrete
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _linear(inp: int, out: int, gain: float) -> nn.Linear:
+    layer = nn.Linear(inp, out)
+    nn.init.orthogonal_(layer.weight, gain=gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(inp: int, hidden: int, out: int, head_gain: float) -> nn.Sequential:
+    """The reference network (MAPPO's MLPBase with layer_N = 1): LayerNorm on the input, two
+    hidden layers Linear → ReLU → LayerNorm with orthogonal weights of gain √2, zero biases,
+    and an orthogonal head of gain ``head_gain`` (0.01 for the action mean, 1 for values)."""
+    relu_gain = nn.init.calculate_gain("relu")
+    return nn.Sequential(
+        nn.LayerNorm(inp),
+        _linear(inp, hidden, relu_gain),
+        nn.ReLU(),
+        nn.LayerNorm(hidden),
+        _linear(hidden, hidden, relu_gain),
+        nn.ReLU(),
+        nn.LayerNorm(hidden),
+        _linear(hidden, out, head_gain),
+    )
+
+
+class GaussianActor(nn.Module):
+    """Diagonal Gaussian policy; std = y_coef · sigmoid(param / x_coef) (HARL's form).
+
+    The log-density and entropy are written out rather than built through
+    ``torch.distributions``: the update runs 200 minibatches per iteration on tiny tensors,
+    where per-op overhead is the cost."""
+
+    def __init__(self, inp: int, act: int, cfg: LearnerConfig):
+        super().__init__()
+        self.mean = mlp(inp, cfg.hidden, act, head_gain=0.01)
+        self.std_param = nn.Parameter(torch.full((act,), cfg.std_x_coef))
+        self.x_coef, self.y_coef = cfg.std_x_coef, cfg.std_y_coef
+
+    def log_std(self) -> torch.Tensor:
+        return torch.log(self.y_coef * torch.sigmoid(self.std_param / self.x_coef))
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator):
+        """Actions [B, act] and their log-probabilities [B]."""
+        mean, log_std = self.mean(obs), self.log_std()
+        noise = torch.randn(mean.shape, generator=generator)
+        action = mean + torch.exp(log_std) * noise
+        return action, gaussian_log_prob(mean, log_std, action)
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.mean(obs)
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Summed over action dimensions: log π(a | s) per sample."""
+        return gaussian_log_prob(self.mean(obs), self.log_std(), actions)
+
+    def entropy(self, obs: torch.Tensor) -> torch.Tensor:
+        """Entropy of the Gaussian (the same for every state)."""
+        return (self.log_std() + 0.5 + _HALF_LOG_2PI).sum()
+
+
+def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    z = (x - mean) * torch.exp(-log_std)
+    return (-0.5 * z.square() - log_std).sum(-1) - _HALF_LOG_2PI * x.shape[-1]
+
+
+class CategoricalActor(nn.Module):
+    """A softmax policy over n actions; the action is one integer column [B, 1]."""
+
+    def __init__(self, inp: int, n: int, cfg: LearnerConfig):
+        super().__init__()
+        self.logits = mlp(inp, cfg.hidden, n, head_gain=0.01)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator):
+        log_p = torch.log_softmax(self.logits(obs), dim=-1)
+        action = torch.multinomial(log_p.exp(), 1, generator=generator)
+        return action, log_p.gather(-1, action).squeeze(-1)
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.logits(obs).argmax(-1, keepdim=True)
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        log_p = torch.log_softmax(self.logits(obs), dim=-1)
+        return log_p.gather(-1, actions.long()).squeeze(-1)
+
+    def entropy(self, obs: torch.Tensor) -> torch.Tensor:
+        """The mean entropy over the states given."""
+        log_p = torch.log_softmax(self.logits(obs), dim=-1)
+        return -(log_p.exp() * log_p).sum(-1).mean()
+
+
+Actor = GaussianActor | CategoricalActor
+
+
+def make_actor(space: ActionSpace | int, inp: int, cfg: LearnerConfig) -> Actor:
+    """The policy for an action space; an int is a Box of that many dimensions."""
+    if isinstance(space, Discrete):
+        return CategoricalActor(inp, space.n, cfg)
+    return GaussianActor(inp, space.dim if isinstance(space, Box) else int(space), cfg)
