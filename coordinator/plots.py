@@ -24,7 +24,8 @@ LINE_STYLES = ("-", "--", ":", "-.")
 def run_setting(run_dir: Path) -> tuple[str, int]:
     """What a run is, without its seed, and its seed."""
     cfg, _ = load_run_config(run_dir)
-    return f"{cfg.task} {cfg.preset} κ={cfg.topology().kappa}", cfg.seed
+    profile = "" if cfg.profile == "default" else f" ({cfg.profile} profile)"
+    return f"{cfg.task} {cfg.preset} κ={cfg.topology().kappa}{profile}", cfg.seed
 
 
 def episode_window(run_dir: Path) -> int:
