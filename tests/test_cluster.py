@@ -282,3 +282,28 @@ def test_a_node_that_stops_acting_fails_the_step_naming_it(tmp_path):
     finally:
         kill_all(processes_of_run(run.name))
         proc.kill()
+
+
+def test_a_simultaneous_preset_hands_every_agent_its_token_at_once(tmp_path):
+    """IPPO (simultaneous, M ≡ 1): the coordinator sends every agent a token and each comes
+    straight back, so no agent waits for another; the numbers equal the in-process run."""
+    start_run(cfg("zenoh", preset="ippo"), tmp_path / "zenoh").run(progress=False)
+    start_run(cfg("inproc", preset="ippo"), tmp_path / "inproc").run(progress=False)
+    z, i = RunDir(tmp_path / "zenoh"), RunDir(tmp_path / "inproc")
+    assert deterministic(z.read_metrics()) == deterministic(i.read_metrics())
+    rows = z.read_traffic()
+    last = max(int(r["iteration"]) for r in rows)
+    sent = {
+        (r["process"], r["peer"])
+        for r in rows
+        if int(r["iteration"]) == last and r["kind"] == "token" and r["direction"] == "out"
+    }
+    # both nodes send their token to the coordinator, never to each other
+    assert sent == {
+        ("node_0", "coordinator"),
+        ("node_1", "coordinator"),
+        ("coordinator", "0"),
+        ("coordinator", "1"),
+    }
+    for a in traffic_report(tmp_path / "zenoh")["agents"]:
+        assert a["token_msgs_in_per_iteration"] == a["token_msgs_out_per_iteration"] == 1

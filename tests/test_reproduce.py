@@ -22,6 +22,9 @@ def test_presets_that_coincide_share_one_run():
             f"kappa-manyagent_ant_6x1-scal-mappo-l-k1-s{s}"
         )
         for s in (0, 1)
+    } | {  # the profiles group's default-profile MAPPO-L is the κ sweep's κ = 5
+        f"profiles-manyagent_ant_6x1-mappo-l-s{s}": f"kappa-manyagent_ant_6x1-scal-mappo-l-k5-s{s}"
+        for s in (0, 1)
     }
 
 
