@@ -101,7 +101,14 @@ _FIELDS: dict[str, dict[str, tuple[str | tuple[str, ...], int] | str]] = {
     # float32 for Box action spaces, int64 for Discrete ones
     "action": {"seq": "int", "group": "int", "action": (("float32", "int64"), 2)},
     # factor M over the T·B samples; absent or nil for the first agent (M = 1)
-    "token": {"iteration": "int", "order": "list", "position": "int", "factor": ("float64", 1)},
+    # parallel: a simultaneous preset's token, sent to every agent at once and straight back
+    "token": {
+        "iteration": "int",
+        "order": "list",
+        "position": "int",
+        "factor": ("float64", 1),
+        "parallel": "bool",
+    },
     "report": {
         "iteration": "int",
         "traffic": "list",
@@ -212,6 +219,8 @@ def token_check(receiver: int | str, n: int, samples: int):
         order, pos, factor = msg["order"], msg["position"], msg.get("factor")
         if sorted(order) != list(range(n)):
             return f"order {order!r} is not a permutation of the {n} agents"
+        if msg.get("parallel"):
+            return _parallel_problem(receiver, order, pos, factor, header)
         turn = order[pos] if pos < n else "coordinator"
         if turn != receiver:
             return f"position {pos} of order {order} is not {receiver}'s turn"
@@ -225,3 +234,19 @@ def token_check(receiver: int | str, n: int, samples: int):
         return None
 
     return check
+
+
+def _parallel_problem(receiver, order: list, pos: int, factor, header: Header) -> str | None:
+    """A simultaneous update: the coordinator hands agent order[pos] its token, which comes
+    straight back from it with position pos + 1; no factor travels."""
+    if factor is not None:
+        return "a parallel token carries no factor"
+    if receiver == "coordinator":
+        sender = f"node/{order[pos - 1]}" if 0 < pos <= len(order) else None
+    else:
+        sender = "coordinator" if pos < len(order) and order[pos] == receiver else None
+    if sender is None:
+        return f"position {pos} of order {order} is not {receiver}'s parallel token"
+    if header.sender != sender:
+        return f"the parallel token at position {pos} comes from {sender}, not {header.sender}"
+    return None

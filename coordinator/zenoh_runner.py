@@ -302,13 +302,18 @@ class ZenohRunner(BaseRunner):
     def train(self) -> dict:
         k, n = self.iteration + 1, self.task.n_agents
         order = self.draw_order()
-        self.bus.put(
-            self.keys.token(order[0]),
-            {"iteration": k, "order": order, "position": 0, "factor": None},
-        )
         timeout = self.cfg.train_timeout_s
-        what = f"the update token of iteration {k} back"
-        self._wait_for("token", COORDINATOR, what, timeout, iteration=k)
+        token = {"iteration": k, "order": order, "position": 0, "factor": None}
+        if self.cfg.preset_spec.sequential:  # agent by agent, the factor M along the token
+            self.bus.put(self.keys.token(order[0]), token)
+            what = f"the update token of iteration {k} back"
+            self._wait_for("token", COORDINATOR, what, timeout, iteration=k)
+        else:  # simultaneous: every agent updates at once, each token comes straight back
+            for pos, agent in enumerate(order):
+                self.bus.put(self.keys.token(agent), {**token, "position": pos, "parallel": True})
+            for returned in range(n):
+                what = f"update token {returned + 1} of {n} of iteration {k} back"
+                self._wait_for("token", COORDINATOR, what, timeout, iteration=k)
         per_agent = {}
         for i in range(n):
             node = ProcessId.node(i)

@@ -141,11 +141,13 @@ class _Node:
         factor = token.get("factor") if self.sequential else None
         ratio, stats = learner.update_actor(factor)
         order, pos = token["order"], token["position"]
-        passed = compound_factor([f for f in (token.get("factor"), ratio) if f is not None])
-        nxt = self.bus.keys.token(order[pos + 1] if pos + 1 < len(order) else COORDINATOR)
-        self.bus.put(
-            nxt, {"iteration": iteration, "order": order, "position": pos + 1, "factor": passed}
-        )
+        back = {"iteration": iteration, "order": order, "position": pos + 1}
+        if token.get("parallel"):  # a simultaneous update: straight back, no factor
+            self.bus.put(self.bus.keys.token(COORDINATOR), {**back, "parallel": True})
+        else:
+            passed = compound_factor([f for f in (token.get("factor"), ratio) if f is not None])
+            nxt = order[pos + 1] if pos + 1 < len(order) else COORDINATOR
+            self.bus.put(self.bus.keys.token(nxt), {**back, "factor": passed})
         learner.start_critics()  # runs in the gaps from now on (see _background)
         learner.finish_iteration()
         self.unreported = {

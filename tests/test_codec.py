@@ -87,3 +87,21 @@ def test_missing_fields_and_wrong_container():
         from_wire("token", decode(encode([1, 2])))
     with pytest.raises(ValueError, match="no field"):
         to_wire("action", {"seq": 1, "group": 0, "action": np.zeros((1, 1)), "extra": 1})
+
+
+def test_the_token_check_of_a_simultaneous_update():
+    """A parallel token goes from the coordinator to order[pos] and straight back, with no
+    factor; anything else is refused with the reason."""
+    from bus.schema import Header, token_check
+
+    def check(receiver, msg, sender):
+        return token_check(receiver, 3, 10)(msg, Header(1, sender, 0, 0))
+
+    out = {"iteration": 1, "order": [2, 0, 1], "position": 1, "parallel": True}
+    assert check(0, out, "coordinator") is None  # order[1] is agent 0
+    assert "not 1's parallel token" in check(1, out, "coordinator")
+    assert "comes from coordinator, not node/2" in check(0, out, "node/2")
+    back = {**out, "position": 2}  # agent 0's token, back to the coordinator
+    assert check("coordinator", back, "node/0") is None
+    assert "comes from node/0, not node/1" in check("coordinator", back, "node/1")
+    assert "no factor" in check(0, {**out, "factor": np.ones(10)}, "coordinator")
