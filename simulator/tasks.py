@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
 
-from simulator import models
+from simulator import humanoid, models
 from simulator.readout import BODY_FEATURES
 from simulator.safety import BombCost, CostModel, Termination, VelocityCost, WallCost
 
@@ -254,9 +254,9 @@ def _humanoid(n: int, m: int) -> TaskSpec:
         name="humanoid_17x1",
         family="humanoid",
         config="17x1",
-        xml=models.humanoid_xml(),
+        xml=humanoid.humanoid_xml(),
         frame_skip=5,
-        agents=_shared_torso_agents([[j] for j in models.HUMANOID_JOINTS], "torso"),
+        agents=_shared_torso_agents([[j] for j in humanoid.HUMANOID_JOINTS], "torso"),
         cost_units=("torso",),
         team_units=(0,),
         cost=VelocityCost(0.58, planar=True, use_com=True),
