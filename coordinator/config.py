@@ -10,7 +10,7 @@ from pathlib import Path
 from node.config import LEGACY_LAGRANGE_KEYS, LearnerConfig
 from simulator.catalog import Topology, make_topology
 from simulator.env import COST_MODES
-from simulator.graph import GRAPH_KINDS
+from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.tasks import TASK_VERSION, make_task
 
 TRANSPORTS = ("zenoh", "inproc")
@@ -126,7 +126,7 @@ class RunConfig:
 
     def topology(self) -> Topology:
         """The run's task, graph, κ (the preset's or the user's) and neighbourhoods."""
-        diameter = make_topology(self.task, self.graph, None).kappa
+        diameter = make_graph(make_task(self.task), self.graph).diameter
         return make_topology(self.task, self.graph, self.resolved_kappa(diameter))
 
     def resolved_episode_length(self, task_episode_length: int) -> int:

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from node.config import LagrangeConfig
+
 
 def gae(
     rewards: np.ndarray,
@@ -122,6 +124,20 @@ class LagrangeMultiplier:
     adam_m: float = 0.0
     adam_v: float = 0.0
     adam_t: int = 0
+
+    @classmethod
+    def of(cls, cfg: LagrangeConfig, gamma: float) -> LagrangeMultiplier:
+        """λ₀ and the rule's settings from ``[learner.lagrange]``."""
+        return cls(
+            rule=cfg.rule,
+            value=cfg.init,
+            lr=cfg.lr,
+            gamma=gamma,
+            kp=cfg.kp,
+            ki=cfg.ki,
+            kd=cfg.kd,
+            max_value=cfg.max,
+        )
 
     @property
     def adaptive(self) -> bool:

@@ -117,10 +117,7 @@ class Learner:
             self.cost_critic.parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
         )
         self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
-        lag = cfg.lagrange
-        self.lagrange = LagrangeMultiplier(
-            lag.rule, lag.init, lag.lr, cfg.gamma, lag.kp, lag.ki, lag.kd, lag.max
-        )
+        self.lagrange = LagrangeMultiplier.of(cfg.lagrange, cfg.gamma)
         self.update_rule = make_update_rule(cfg)
         self.generator = torch.Generator().manual_seed(seed)
         # actor and critics shuffle with their own generators, so the critic update may run
