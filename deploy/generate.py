@@ -38,6 +38,7 @@ from bus.keys import KeySpace
 from deploy import security
 
 K8S_ROUTER = "safehop-router"  # the router's Service name inside the cluster
+CONTAINER_UID = 10001  # the Dockerfile's non-root user (uid = gid), which the containers run as
 GUIDE = "docs/deploy.md"
 
 
@@ -267,6 +268,7 @@ def _compose(place: Placement, names: list[str]) -> str:
             "command": cmds[name][len(shlex.split(place.safehop)) :],
             "entrypoint": shlex.split(place.safehop),
             "network_mode": "host",
+            "user": f"{CONTAINER_UID}:{CONTAINER_UID}",
             "volumes": list(volumes),
             "restart": "no" if name == "coordinator" else "on-failure",
             **({} if name == "coordinator" else {"depends_on": ["coordinator"]}),
@@ -336,7 +338,24 @@ def _deployment(place, ns: str, name: str, host: str, cmd: list[str]) -> dict:
     ]
     if name == "coordinator":
         mounts.append({"name": "config", "mountPath": f"{inst}/run.toml", "subPath": "run.toml"})
-    container = {"name": role, "image": place.image, "command": cmd, "volumeMounts": mounts}
+    user = {"runAsUser": CONTAINER_UID, "runAsGroup": CONTAINER_UID, "runAsNonRoot": True}
+    container = {
+        "name": role,
+        "image": place.image,
+        # a host that loaded the image by hand (no registry) runs it even when tagged latest
+        "imagePullPolicy": "IfNotPresent",
+        "command": cmd,
+        "volumeMounts": mounts,
+        "securityContext": user,
+    }
+    # the kubelet creates a missing hostPath owned by root: hand it to the container's user
+    owner = {
+        "name": "state-owner",
+        "image": place.image,
+        "command": ["chown", f"{CONTAINER_UID}:{CONTAINER_UID}", place.state_dir],
+        "volumeMounts": [{"name": "state", "mountPath": place.state_dir}],
+        "securityContext": {"runAsUser": 0},
+    }
     if name == "coordinator":
         container["ports"] = [{"containerPort": place.port}]
     return {
@@ -351,6 +370,7 @@ def _deployment(place, ns: str, name: str, host: str, cmd: list[str]) -> dict:
                 "metadata": {"labels": {"app": "safehop", "role": role}},
                 "spec": {
                     "nodeSelector": {"kubernetes.io/hostname": host},
+                    "initContainers": [owner],
                     "containers": [container],
                     "volumes": [
                         {"name": "config", "secret": {"secretName": f"safehop-{role}"}},
