@@ -1,9 +1,11 @@
-"""The gate every received message passes before a process sees it: it must decode, fit
-its kind's schema, belong to this run, come from the process that publishes on its key,
-belong to the current recovery epoch, be newer than the last one from that sender on that
-key, and pass the receiving process's own checks (shapes of its task). A message that
-fails is refused with the reason; the guard counts refusals by reason and logs them with
-the key and the sender the message claims. Pure: no Zenoh here, so it is tested alone."""
+"""The gate every received message passes before a process sees it: it must be no larger
+than its key's largest legitimate message, carry a valid tag for this process from the
+sender it names (bus/integrity.py), decode, fit its kind's schema, belong to this run, come
+from the process that publishes on its key, belong to the current recovery epoch, be the
+next message of that sender on that key, and pass the receiving process's own checks
+(shapes of its task). A message that fails is refused with the reason; the guard counts
+refusals by reason and logs them with the key and the sender the message claims. Pure: no
+Zenoh here, so it is tested alone."""
 
 from __future__ import annotations
 
@@ -12,13 +14,15 @@ from collections import Counter
 from collections.abc import Callable
 
 from bus.codec import CodecError, decode
+from bus.integrity import IntegrityError, Keyring
 from bus.keys import KeySpace, legitimate_sender
 from bus.schema import Header, unwrap
 
 log = logging.getLogger("safehop.bus")
 LOG_FIRST = 20  # refusals logged in full per reason; after that one in LOG_EVERY
 LOG_EVERY = 1000
-MAX_LEAP = 1 << 12  # the furthest a sender's count may move ahead between two admitted messages
+# the largest message on a key without a limit of its own (Guard.limits): control messages
+DEFAULT_LIMIT = 4096
 
 Check = Callable[[dict, Header], "str | None"]
 
@@ -30,8 +34,17 @@ class Refused(ValueError):
 
 
 class Guard:
-    def __init__(self, keys: KeySpace, epoch: int = 0):
-        self.keys, self.epoch = keys, epoch
+    def __init__(
+        self,
+        keys: KeySpace,
+        epoch: int = 0,
+        keyring: Keyring | None = None,
+        limits: dict[str, int] | None = None,
+    ):
+        """``keyring``: this process's keys; until it has one every message is refused.
+        ``limits``: the largest legitimate message per key, in bytes (bus/schema.py)."""
+        self.keys, self.epoch, self.keyring = keys, epoch, keyring
+        self.limits = dict(limits or {})
         self.refused: Counter[str] = Counter()
         self._last: dict[tuple[str, str], tuple[int, int]] = {}  # (key, sender) -> (epoch, n)
         self._checks: dict[str, Check] = {}
@@ -45,6 +58,15 @@ class Guard:
         """The message, or None (refused, counted and logged)."""
         sender = "?"
         try:
+            limit = self.limits.get(key, DEFAULT_LIMIT)
+            if len(payload) > limit:
+                raise Refused("size", f"{len(payload)} bytes, the largest on {key} is {limit}")
+            if self.keyring is None:
+                raise Refused("integrity", "this process has no key yet")
+            try:
+                payload, sender = self.keyring.open(key, payload)
+            except IntegrityError as err:
+                raise Refused("integrity", str(err)) from None
             try:
                 value = decode(payload)
             except CodecError as err:
@@ -53,7 +75,8 @@ class Guard:
                 header, message = unwrap(kind, value)
             except CodecError as err:
                 raise Refused("schema", str(err)) from None
-            sender = header.sender
+            if header.sender != sender:
+                raise Refused("integrity", f"signed by {sender}, claims {header.sender}")
             self._vet(kind, peer, key, header, message)
         except Refused as err:
             self._refuse(err, key, sender)
@@ -75,10 +98,10 @@ class Guard:
                 "replay",
                 f"message {header.n} of epoch {header.epoch} after {last[1]} of {last[0]}",
             )
-        # delivery per key is reliable and in order: a sender's count never leaps ahead,
-        # and one forged leap must not make its real messages look like replays
-        if last is not None and header.epoch == last[0] and header.n > last[1] + MAX_LEAP:
-            raise Refused("replay", f"message {header.n} leaps ahead of {last[1]}")
+        # delivery per key is reliable and in order, and the guard sees every message of
+        # the epoch: the next one admissible is the one after the last, nothing further
+        if last is not None and header.epoch == last[0] and header.n != last[1] + 1:
+            raise Refused("sequence", f"message {header.n} does not follow {last[1]}")
         check = self._checks.get(key)
         problem = check(message, header) if check is not None else None
         if problem is not None:

@@ -8,11 +8,13 @@ Both decode to a dict with these names, so process code reads ``msg["reward"]``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from bus.codec import CodecError
+from bus.codec import CodecError, encode
+from bus.integrity import tag_room
 
 
 @dataclass(frozen=True)
@@ -250,3 +252,46 @@ def _parallel_problem(receiver, order: list, pos: int, factor, header: Header) -
     if header.sender != sender:
         return f"the parallel token at position {pos} comes from {sender}, not {header.sender}"
     return None
+
+
+# what a message may add to its body: the header ([run, sender ≤ 64 chars, epoch, n]) and
+# msgpack's framing, with room to spare
+HEADER_ROOM = 128
+REPORT_LIMIT = 1 << 20  # reports carry traffic rows and statistics, not task-shaped arrays
+
+
+def size_limits(
+    keys,
+    state_dims: Sequence[int],
+    action_dims: Sequence[int],
+    rows: int,
+    samples: int,
+    tags: int,
+) -> dict[str, int]:
+    """The largest legitimate message per key of a run, in bytes: the encoded size of the
+    largest body its kind can have for these shapes (``rows`` copies in the largest env
+    group, ``samples`` per rollout), plus the header and ``tags`` integrity tags. Anything
+    larger is refused as ``size`` before it is decoded (bus/guard.py)."""
+    room = HEADER_ROOM + tag_room(tags)
+    n = len(state_dims)
+    limits = {}
+    for j, dim in enumerate(state_dims):
+        block = np.zeros((rows, dim), np.float32)
+        flags, ones = np.zeros(rows, bool), np.zeros(rows, np.float32)
+        body = [2**63, 2**63, block, ones, ones, flags, flags, block]
+        limits[keys.state(j)] = len(encode(body)) + room
+    for i, dim in enumerate(action_dims):
+        body = [2**63, 2**63, np.zeros((rows, dim), np.int64)]  # int64: the wider dtype
+        limits[keys.action(i)] = len(encode(body)) + room
+    token = {
+        "iteration": 2**63,
+        "order": [2**63] * n,
+        "position": 2**63,
+        "factor": np.zeros(samples, np.float64),
+        "parallel": True,
+    }
+    for who in [*range(n), "coordinator"]:
+        limits[keys.token(who)] = len(encode(token)) + room
+    for who in [*range(n), "sim"]:
+        limits[keys.report(who)] = REPORT_LIMIT
+    return limits

@@ -14,6 +14,7 @@ import zenoh
 
 from bus.codec import encode, raw_size
 from bus.guard import Guard
+from bus.integrity import Keyring
 from bus.keys import KeySpace
 from bus.schema import Header, wrap
 from bus.traffic import Traffic
@@ -115,6 +116,13 @@ class RawSession:
         """Blocking on a full queue, like the Bus (Zenoh's default would drop)."""
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
+    def get(self, key: str, timeout: float = 5.0) -> bytes | None:
+        """The first reply of a queryable on ``key``, None when none answers."""
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
     def subscribe(self, key_expr: str, on_sample: Callable[[str, bytes], None]) -> None:
         """``on_sample(key, payload)`` for every sample on ``key_expr`` (wildcards allowed)."""
         self._declared.append(
@@ -145,9 +153,12 @@ class Bus:
         sender: str = "?",
         extra: dict | None = None,
         config_file: str | None = None,
+        keyring: Keyring | None = None,
     ):
         """``config_file``: a Zenoh config file to use instead of building one (then
-        ``endpoint`` only labels the session in errors)."""
+        ``endpoint`` only labels the session in errors). ``keyring``: this process's
+        message keys (bus/integrity.py); without one it can neither send nor receive until
+        ``keyring`` is set, e.g. to the run key the coordinator serves."""
         self.keys, self.mode, self.endpoint, self.sender = keys, mode, endpoint, sender
         at = None if config_file else endpoint
         try:
@@ -158,7 +169,7 @@ class Bus:
             ) from None
         self.traffic = Traffic()
         self.inbox: queue.Queue = queue.Queue()
-        self.guard = Guard(keys)
+        self.guard = Guard(keys, keyring=keyring)
         self._sent: dict[str, int] = {}  # messages put per key
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pulled: dict[str, zenoh.Subscriber] = {}
@@ -174,7 +185,9 @@ class Bus:
         kind, peer = self.keys.parse(key)
         n = self._sent[key] = self._sent.get(key, -1) + 1
         header = Header(self.keys.tag, self.sender, self.guard.epoch, n)
-        payload = encode(wrap(header, kind, message))
+        if self.keyring is None:
+            raise RuntimeError(f"{self.sender} has no message keys yet; it cannot put on {key}")
+        payload = self.keyring.seal(key, encode(wrap(header, kind, message)))
         pub = self._publishers.get(key)
         if pub is None:
             # Lock-step training cannot lose a message: block on a full queue instead of
@@ -255,6 +268,16 @@ class Bus:
         kind, peer, key, payload = raw
         message = self.guard.admit(kind, peer, key, payload)
         return None if message is None else (kind, peer, message)
+
+    @property
+    def keyring(self) -> Keyring | None:
+        return self.guard.keyring
+
+    @keyring.setter
+    def keyring(self, ring: Keyring) -> None:
+        if ring.me != self.sender:
+            raise ValueError(f"the keyring is {ring.me}'s, this process is {self.sender}")
+        self.guard.keyring = ring
 
     @property
     def epoch(self) -> int:

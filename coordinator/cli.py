@@ -148,6 +148,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _keyring(path: str | None, me: str):
+    """The message keys in ``path`` (None: none given), which must be ``me``'s."""
+    if path is None:
+        return None
+    from bus.integrity import Keyring
+
+    ring = Keyring.from_file(path)
+    if ring.me != me:
+        raise ConfigError(f"the keyring {path} is {ring.me}'s, not {me}'s: give {me}'s")
+    return ring
+
+
 def _cmd_coordinator(args: argparse.Namespace) -> int:
     from coordinator.rundir import RunDir
     from coordinator.zenoh_runner import ZenohRunner
@@ -164,13 +176,19 @@ def _cmd_coordinator(args: argparse.Namespace) -> int:
             "--secure makes its own credentials; a --zenoh-config file brings its own: "
             "give one of the two"
         )
-    runner = ZenohRunner(cfg, RunDir.create(args.run_dir, cfg), zenoh_config=args.zenoh_config)
+    if args.keyring and cfg.secure != "off":
+        raise ConfigError("--secure makes every process's keys; give --secure or --keyring")
+    keyring = _keyring(args.keyring, "coordinator")
+    runner = ZenohRunner(
+        cfg, RunDir.create(args.run_dir, cfg), zenoh_config=args.zenoh_config, keyring=keyring
+    )
     print(
         f"coordinator for run {runner.keys.run} listening on {runner.endpoint}; start "
         f"`safehop sim` and {runner.task.n_agents} x `safehop node` with --connect "
         f"{runner.endpoint} --run {runner.keys.run}"
         + (
-            f" --credentials {runner.secure_dir}/NAME.json (NAME: sim, node_0, ...)"
+            f" --credentials {runner.secure_dir}/NAME.json --keyring "
+            f"{runner.secure_dir}/NAME.keyring.json (NAME: sim, node_0, ...)"
             if cfg.secure != "off"
             else ""
         ),
@@ -302,6 +320,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the router's whole Zenoh config (from `safehop deploy generate`: listen "
         "endpoint, TLS, access control)",
     )
+    p.add_argument(
+        "--keyring",
+        metavar="FILE",
+        help="the coordinator's message keys (from `safehop deploy generate` with secure "
+        "on); without it the coordinator makes a run key and serves it",
+    )
     _secure_argument(p)
     p.set_defaults(func=_cmd_coordinator)
     p = sub.add_parser("eval", help="the trained decentralised policies on fresh episodes")
@@ -339,6 +363,13 @@ def build_parser() -> argparse.ArgumentParser:
             "--credentials",
             metavar="FILE",
             help="this process's credentials for a secure run (RUN_DIR/secure/NAME.json)",
+        )
+        p.add_argument(
+            "--keyring",
+            metavar="FILE",
+            help="this process's message keys for a secure run "
+            "(RUN_DIR/secure/NAME.keyring.json); without it the process asks the "
+            "coordinator for the run key",
         )
         p.add_argument(
             "--zenoh-config",

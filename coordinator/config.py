@@ -7,6 +7,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from bus.schema import size_limits
 from node.config import LEGACY_LAGRANGE_KEYS, LearnerConfig
 from simulator.catalog import Topology, make_topology
 from simulator.env import COST_MODES
@@ -128,6 +129,14 @@ class RunConfig:
         """The run's task, graph, κ (the preset's or the user's) and neighbourhoods."""
         diameter = make_graph(make_task(self.task), self.graph).diameter
         return make_topology(self.task, self.graph, self.resolved_kappa(diameter))
+
+    def message_limits(self, keys, topology: Topology) -> dict[str, int]:
+        """The largest legitimate message per key of this run, in bytes (bus/schema.py)."""
+        rows = -(-self.num_envs // self.env_groups)  # the largest env group
+        n = topology.task.n_agents
+        return size_limits(
+            keys, topology.state_dims, topology.action_dims, rows, self.steps_per_iteration, n + 2
+        )
 
     def resolved_episode_length(self, task_episode_length: int) -> int:
         """The configured episode length, or the task's own where none is set."""

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from bus.control import START, Position
+from bus.integrity import KEY_BYTES, Keyring
 from bus.keys import KeySpace, sender
 from bus.session import Bus, endpoint_of
 from coordinator.cluster import die_with_parent
@@ -37,13 +38,26 @@ def run_process(args: argparse.Namespace) -> int:
             args.connect = args.connect or endpoint_of(args.zenoh_config, "client")
         elif not args.connect:
             raise ValueError("give --connect tcp/HOST:PORT (or a --zenoh-config file)")
+        ring = Keyring.from_file(args.keyring) if args.keyring else None
+        if ring is not None and ring.me != who:
+            raise ValueError(f"the keyring {args.keyring} is {ring.me}'s, this process is {who}")
         with Bus(
-            keys, "client", args.connect, sender=who, extra=extra, config_file=args.zenoh_config
+            keys,
+            "client",
+            args.connect,
+            sender=who,
+            extra=extra,
+            config_file=args.zenoh_config,
+            keyring=ring,
         ) as bus:
             cfg = config_from_toml(
                 bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
                 where=f"config of run {args.run}",
             )
+            if ring is None:
+                bus.keyring = Keyring.plain(who, _run_key(bus, keys, cfg))
+            topology = cfg.topology()
+            bus.guard.limits = cfg.message_limits(keys, topology)
             position = Position.from_bytes(bus.fetch(keys.ctl("position"), CONFIG_FETCH_TIMEOUT_S))
             where = "" if position == START else f", resuming after iteration {position.iteration}"
             print(
@@ -56,7 +70,7 @@ def run_process(args: argparse.Namespace) -> int:
 
                 run_simulator(bus, cfg, cfg.startup_timeout_s, save_dir, position)
             else:
-                _node(bus, cfg, args, save_dir, position)
+                _node(bus, cfg, topology, args, save_dir, position)
     except (TimeoutError, ConnectionError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         return 1
@@ -64,10 +78,22 @@ def run_process(args: argparse.Namespace) -> int:
     return 0
 
 
-def _node(bus: Bus, cfg, args: argparse.Namespace, save_dir: Path | None, position) -> None:
+def _run_key(bus: Bus, keys: KeySpace, cfg) -> bytes:
+    if cfg.secure != "off":
+        raise ValueError(
+            f"run {keys.run} is secure: give this process its --keyring "
+            "(RUN_DIR/secure/NAME.keyring.json)"
+        )
+    key = bus.fetch(keys.ctl("key"), CONFIG_FETCH_TIMEOUT_S)
+    if len(key) != KEY_BYTES:
+        raise ValueError(f"the coordinator's run key has {len(key)} bytes, not {KEY_BYTES}")
+    return key
+
+
+def _node(bus: Bus, cfg, topology, args: argparse.Namespace, save_dir: Path | None, position):
     from node.process import run_node
 
     task = make_task(cfg.task)
     if not 0 <= args.agent < task.n_agents:
         raise ValueError(f"--agent {args.agent}: {task.name} has agents 0..{task.n_agents - 1}")
-    run_node(bus, args.agent, cfg, cfg.topology(), save_dir, position)
+    run_node(bus, args.agent, cfg, topology, save_dir, position)

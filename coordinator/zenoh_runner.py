@@ -10,6 +10,7 @@ import threading
 import time
 
 from bus.control import START, Position
+from bus.integrity import Keyring, new_secret
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, ProcessId, run_id_from
 from bus.schema import token_check
 from bus.session import Bus, endpoint_of
@@ -58,13 +59,19 @@ class ZenohRunner(BaseRunner):
         run_dir: RunDir,
         run_id: str | None = None,
         zenoh_config: str | None = None,
+        keyring: Keyring | None = None,
     ):
         """``zenoh_config``: the router's whole Zenoh config file (its listen endpoint,
-        TLS and access control), e.g. from ``safehop deploy generate``."""
+        TLS and access control), e.g. from ``safehop deploy generate``; ``keyring``: the
+        coordinator's pairwise message keys that came with it. Without either, a secure run
+        makes every process's keys, and a plain one a run key it serves to every process."""
         super().__init__(cfg, run_dir)
         self.keys = KeySpace(run_id or run_id_from(run_dir.path.name))
         self.endpoint = endpoint_of(zenoh_config, "router") if zenoh_config else cfg.endpoint
         extra = self._secure_router() if cfg.secure != "off" else None
+        if keyring is None and cfg.secure != "off":
+            keyring = security.write_keyrings(self.secure_dir, self.keys, self.neighbourhoods)
+        self.run_key = new_secret() if keyring is None else None
         self.bus = Bus(
             self.keys,
             "router",
@@ -73,9 +80,13 @@ class ZenohRunner(BaseRunner):
             sender=COORDINATOR,
             extra=extra,
             config_file=zenoh_config,
+            keyring=keyring or Keyring.plain(COORDINATOR, self.run_key),
         )
         self._closed = False
+        self.bus.guard.limits = cfg.message_limits(self.keys, self.topology)
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
+        if self.run_key is not None:  # plain: whoever reaches the router may ask (docs)
+            self.bus.serve(self.keys.ctl("key"), lambda: self.run_key)
         self.position = START  # recovery epoch and the iteration every process starts after
         self.restarts = 0
         self.bus.serve(self.keys.ctl("position"), lambda: self.position.to_bytes())
@@ -131,7 +142,12 @@ class ZenohRunner(BaseRunner):
     def credentials_args(self, name: str) -> list[str]:
         if self.cfg.secure == "off":
             return []
-        return ["--credentials", str(self.secure_dir / f"{name}.json")]
+        return [
+            "--credentials",
+            str(self.secure_dir / f"{name}.json"),
+            "--keyring",
+            str(self.secure_dir / security.keyring_file(name)),
+        ]
 
     @property
     def expected(self) -> list[ProcessId]:

@@ -157,6 +157,9 @@ def commands(place: Placement, n_agents: int) -> dict[str, list[str]]:
             "--save-dir",
             f"{state}/nodes",
         ]
+    if place.secure != "off":  # every process's message keys (bus/integrity.py)
+        for name, cmd_line in out.items():
+            cmd_line += ["--keyring", f"{inst}/secrets/{security.keyring_file(name)}"]
     return out
 
 
@@ -177,6 +180,8 @@ def _security(place, out: Path, names, keys, hoods) -> tuple[dict, dict[str, dic
         subjects = security.write_certificates(secrets, names, hosts)
         router = security.mtls_router(secrets)
     router["access_control"] = security.access_control(keys, hoods, subjects)
+    coordinator = security.write_keyrings(secrets, keys, hoods)
+    security.write_private(secrets / security.keyring_file("coordinator"), coordinator.to_json())
     local, remote = str(secrets), f"{place.install_dir}/secrets"
 
     def relocate(fragment: dict) -> dict:
@@ -316,7 +321,7 @@ def _pod_files(out: Path, name: str) -> dict[str, str]:
     the coordinator."""
     stem = security.ROUTER if name == "coordinator" else name
     files = {f"{stem}.json5": (out / "k8s-zenoh" / f"{stem}.json5").read_text()}
-    own = [f"{stem}.key", f"{stem}.pem", f"{security.CA}.pem"]
+    own = [f"{stem}.key", f"{stem}.pem", f"{security.CA}.pem", security.keyring_file(name)]
     if name == "coordinator":
         own.append(security.DICTIONARY)
         files["run.toml"] = (out / "run.toml").read_text()

@@ -20,6 +20,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus.integrity import Keyring, new_secret
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, ProcessId
 
 MODES = ("off", "usrpwd", "mtls")
@@ -60,6 +61,49 @@ def grants(keys: KeySpace, hoods: list[tuple[int, ...]]) -> dict[str, Grants]:
             alive=keys.alive("node", i),
         )
     return out
+
+
+def keyrings(keys: KeySpace, hoods: list[tuple[int, ...]]) -> dict[str, Keyring]:
+    """Every process's pairwise message keys (bus/integrity.py), the coordinator's
+    included, by process name (``node_3``, ``sim``, ``coordinator``), from a fresh secret
+    that is not kept: each keyring holds the keys of its own pairs, and per key it puts on,
+    the processes that subscribe to that key (the grants above)."""
+    n = len(hoods)
+    header_name = {p.name: str(p) for p in ProcessId.everyone(n)}  # node_3 -> node/3
+    header_name[COORDINATOR] = COORDINATOR
+    puts = {name: g.publish for name, g in grants(keys, hoods).items()}
+    puts[COORDINATOR] = [keys.token(i) for i in range(n)] + [
+        keys.ctl(c) for c in ("start", "stop", "rewind")
+    ]
+    receivers: dict[str, list[str]] = {}
+    for name, g in grants(keys, hoods).items():
+        for key in g.subscribe:
+            receivers.setdefault(key, []).append(header_name[name])
+    # the router's own session: the reports and the coordinator's token
+    for key in [keys.report(SIMULATOR), keys.token(COORDINATOR), *map(keys.report, range(n))]:
+        receivers.setdefault(key, []).append(COORDINATOR)
+    master, everyone = new_secret(), list(header_name.values())
+    return {
+        name: Keyring.pairwise(
+            header_name[name], master, everyone, {k: receivers[k] for k in puts[name]}
+        )
+        for name in header_name
+    }
+
+
+def write_keyrings(directory: Path, keys: KeySpace, hoods: list[tuple[int, ...]]) -> Keyring:
+    """``<name>.keyring.json`` per process (readable by its owner only); returns the
+    coordinator's keyring."""
+    directory.mkdir(parents=True, exist_ok=True)
+    rings = keyrings(keys, hoods)
+    for name, ring in rings.items():
+        if name != COORDINATOR:
+            write_private(directory / keyring_file(name), ring.to_json())
+    return rings[COORDINATOR]
+
+
+def keyring_file(name: str) -> str:
+    return f"{name}.keyring.json"
 
 
 def access_control(keys: KeySpace, hoods: list[tuple[int, ...]], subjects: dict[str, dict]) -> dict:

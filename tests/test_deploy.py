@@ -100,6 +100,7 @@ def test_every_generated_file_parses(tmp_path, secure):
             "ca.pem",
             "node_3.json5",
             "node_3.key",
+            "node_3.keyring.json",
             "node_3.pem",
         ]
     run_cfg = load_config(out / "run.toml")

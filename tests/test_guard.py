@@ -1,24 +1,35 @@
-"""The gate every received message passes (bus/guard.py): run, sender, epoch, replay and the
-receiver's own checks; each refusal is counted by reason. Pure: no Zenoh needed."""
+"""The gate every received message passes (bus/guard.py): size, integrity, run, sender,
+epoch, replay, sequence and the receiver's own checks; each refusal is counted by reason.
+Pure: no Zenoh needed."""
 
 import numpy as np
 import pytest
 
 from bus.codec import encode
 from bus.guard import Guard
+from bus.integrity import Keyring
 from bus.keys import KeySpace
 from bus.schema import Header, wrap
 
 KEYS = KeySpace("guarded")
 KEY = KEYS.action(2)
+RUN_KEY = bytes(range(32))
 
 
 def action(seq=0, rows=3, cols=4, dtype=np.float32):
     return {"seq": seq, "group": 0, "action": np.zeros((rows, cols), dtype)}
 
 
-def wire(message, sender="node/2", epoch=0, n=0, run=KEYS.tag, kind="action"):
-    return encode(wrap(Header(run, sender, epoch, n), kind, message))
+def seal(payload, sender="node/2", key=KEY, run_key=RUN_KEY):
+    return Keyring.plain(sender, run_key).seal(key, payload)
+
+
+def wire(message, sender="node/2", epoch=0, n=0, run=KEYS.tag, kind="action", key=KEY):
+    return seal(encode(wrap(Header(run, sender, epoch, n), kind, message)), sender, key)
+
+
+def guard_of(epoch=0, me="sim/0", limits=None):
+    return Guard(KEYS, epoch, Keyring.plain(me, RUN_KEY), limits)
 
 
 def admit(guard, payload, kind="action", peer="2", key=KEY):
@@ -26,21 +37,72 @@ def admit(guard, payload, kind="action", peer="2", key=KEY):
 
 
 def test_a_well_formed_message_is_admitted_once():
-    guard = Guard(KEYS)
+    guard = guard_of()
     assert admit(guard, wire(action(), n=0))["seq"] == 0
     assert admit(guard, wire(action(seq=1), n=1))["seq"] == 1
     assert admit(guard, wire(action(seq=1), n=1)) is None  # the same message again
     assert admit(guard, wire(action(seq=0), n=0)) is None  # an old one replayed
     assert guard.refused == {"replay": 2}
-    assert admit(guard, wire(action(seq=2), n=10**6)) is None  # a forged leap ahead
+    assert admit(guard, wire(action(seq=2), n=10**6)) is None  # a leap ahead
+    assert guard.refused["sequence"] == 1
     assert admit(guard, wire(action(seq=2), n=2))["seq"] == 2  # ... blocks nothing
+
+
+def test_a_tag_proves_the_bytes_the_key_and_the_sender():
+    guard = guard_of()
+    genuine = wire(action(), n=0)
+    flipped = bytearray(genuine)
+    flipped[20] ^= 0x04  # e.g. the count, or a number in the body
+    other_key = wire(action(), n=0, key=KEYS.action(3))  # a real message, put elsewhere
+    foreign = seal(encode(wrap(Header(KEYS.tag, "node/2", 0, 0), "action", action())),
+                   run_key=bytes(32))  # fmt: skip
+    claims = seal(encode(wrap(Header(KEYS.tag, "node/2", 0, 0), "action", action())), "node/3")
+    for bad in (bytes(flipped), other_key, foreign, claims, genuine[:-3], b"", genuine[:10]):
+        assert admit(guard, bad) is None
+    assert guard.refused == {"integrity": 7}
+    assert admit(guard, genuine) is not None  # none of them left a trace
+    assert admit(Guard(KEYS), genuine) is None  # no key yet: nothing is admitted
+
+
+def test_a_message_larger_than_its_key_allows_is_refused_before_decoding():
+    guard = guard_of(limits={KEY: 200})
+    big = wire(action(rows=30))
+    assert len(big) > 200 and admit(guard, big) is None
+    assert guard.refused == {"size": 1}
+    assert admit(guard, b"\xc1" * 5000, kind="ctl", peer="stop", key=KEYS.ctl("stop")) is None
+    assert guard.refused == {"size": 2}  # control keys: 4 KiB unless told otherwise
+    assert admit(guard, wire(action())) is not None
+
+
+def test_with_pairwise_keys_no_process_can_make_anothers_messages():
+    master = bytes(range(100, 132))
+    everyone = ["coordinator", "sim/0", "node/2", "node/3", "node/4"]
+    ring = {p: Keyring.pairwise(p, master, everyone, {KEYS.token(4): ["node/4"]})
+            for p in everyone}  # fmt: skip
+    token = {"iteration": 1, "order": [2, 4, 3], "position": 1}
+
+    def from_(sender, n=0):
+        payload = encode(wrap(Header(KEYS.tag, sender, 0, n), "token", token))
+        return ring[sender].seal(KEYS.token(4), payload)
+
+    receiver = Guard(KEYS, keyring=ring["node/4"], limits={KEYS.token(4): 1 << 16})
+    assert receiver.admit("token", "4", KEYS.token(4), from_("node/2")) == token
+    # node 3 makes node 2's token with every key it holds: none is the one 2 and 4 share
+    payload = encode(wrap(Header(KEYS.tag, "node/2", 0, 1), "token", token))
+    forged = Keyring("node/2", ring["node/3"].keys, {KEYS.token(4): ["node/4"]})
+    assert receiver.admit("token", "4", KEYS.token(4), forged.seal(KEYS.token(4), payload)) is None
+    assert receiver.refused == {"integrity": 1}
+    # and a tag for node 4 does not open for anyone else
+    other = Guard(KEYS, keyring=ring["node/3"], limits={KEYS.token(4): 1 << 16})
+    assert other.admit("token", "4", KEYS.token(4), from_("node/2", 1)) is None
+    assert other.refused == {"integrity": 1}
 
 
 @pytest.mark.parametrize(
     "payload, reason",
     [
-        (b"\xc1\x00garbage", "malformed"),
-        (encode([1, 2, 3]), "schema"),
+        (seal(b"\xc1\x00garbage"), "malformed"),
+        (seal(encode([1, 2, 3])), "schema"),
         (wire({"seq": 0, "group": 0, "action": np.full((3, 4), np.nan, np.float32)}), "schema"),
         (wire(action(dtype=np.float64)), "schema"),
         (wire(action(), run=KEYS.tag ^ 1), "run"),
@@ -50,16 +112,17 @@ def test_a_well_formed_message_is_admitted_once():
     ],
 )
 def test_bad_messages_are_refused_and_counted_by_reason(payload, reason):
-    guard = Guard(KEYS)
+    guard = guard_of()
     assert admit(guard, payload) is None
     assert guard.refused == {reason: 1} and guard.total_refused == 1
 
 
 def test_stale_epochs_are_refused_but_a_rewind_may_announce_the_next():
-    guard = Guard(KEYS, epoch=2)
+    guard = guard_of(epoch=2)
     assert admit(guard, wire(action(), epoch=1)) is None
     assert guard.refused == {"epoch": 1}
     rewind = encode(wrap(Header(KEYS.tag, "coordinator", 3, 0), "ctl", {"epoch": 3}))
+    rewind = seal(rewind, "coordinator", KEYS.ctl("rewind"))
     assert guard.admit("ctl", "rewind", KEYS.ctl("rewind"), rewind) == {"epoch": 3}
     guard.epoch = 3
     # a new epoch starts the sender's count again
@@ -67,7 +130,7 @@ def test_stale_epochs_are_refused_but_a_rewind_may_announce_the_next():
 
 
 def test_the_receivers_own_check_refuses_wrong_shapes():
-    guard = Guard(KEYS)
+    guard = guard_of()
     guard.expect(KEY, lambda m, h: None if m["action"].shape[1] == 4 else "wrong action dim")
     assert admit(guard, wire(action(cols=5))) is None
     assert guard.refused == {"shape": 1}
@@ -75,9 +138,11 @@ def test_the_receivers_own_check_refuses_wrong_shapes():
 
 
 def test_control_keys_take_only_the_coordinator():
-    guard = Guard(KEYS)
+    guard = guard_of()
     stop = {"run": KEYS.run}
     forged = encode(wrap(Header(KEYS.tag, "node/1", 0, 0), "ctl", stop))
+    forged = seal(forged, "node/1", KEYS.ctl("stop"))
     assert guard.admit("ctl", "stop", KEYS.ctl("stop"), forged) is None
     real = encode(wrap(Header(KEYS.tag, "coordinator", 0, 0), "ctl", stop))
+    real = seal(real, "coordinator", KEYS.ctl("stop"))
     assert guard.admit("ctl", "stop", KEYS.ctl("stop"), real) == stop

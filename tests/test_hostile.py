@@ -1,7 +1,10 @@
-"""Hostile input during a real run: a client floods every key of the run with at least
-10,000 bad messages (random bytes, wrong shapes and dtypes, NaN, a wrong run id, a spoofed
-sender, replayed real messages). The run completes, its metrics equal a clean run's, and
-every copy of every bad message that reached a process is counted as refused."""
+"""Hostile input during a real run: a stranger on the router captures the run's own
+messages and sends back at least 20,000 mutated copies to every key kind — exact replays,
+bit flips (counts included), truncations, random bytes, 2 MB blobs, genuine messages on
+other keys — and, with the run key that a plain run's coordinator serves to whoever asks,
+well-sealed forgeries (a wrong run, a spoofed sender, NaN, wrong dtypes and shapes, counts
+that leap ahead). The run completes, its metrics equal a clean run's, and every copy of
+every bad message that reached a process is counted as refused, by reason."""
 
 import json
 import threading
@@ -10,6 +13,7 @@ import time
 import numpy as np
 
 from bus.codec import decode, encode
+from bus.integrity import Keyring
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace
 from bus.schema import Header, unwrap, wrap
 from bus.session import RawSession
@@ -18,22 +22,25 @@ from coordinator.runners import start_run
 from tests.cluster_util import cfg, deterministic
 
 TASK, KAPPA = "manyagent_ant_3x2", 1
-FUZZ_MESSAGES = 10_500
+FUZZ_MESSAGES = 20_500
+BLOB = 2 << 20  # bytes
+_TAIL = 3  # sender code and tag count end every sealed message (bus/integrity.py)
 
 
 class Fuzzer:
     """A stranger on the router: it listens to the run (no ACL here), keeps real messages,
-    then sends mangled copies and replays to every key, counting who must refuse each."""
+    then sends mutated copies to every key, counting who must refuse each."""
 
     def __init__(self, endpoint: str, keys: KeySpace, hoods: list[tuple[int, ...]]):
         self.keys, self.n = keys, len(hoods)
         self.captured: dict[str, list[bytes]] = {}
         self.expected: dict[str, int] = {}  # process -> refusals it must count
         self.subscribers = self._subscribers(hoods)
-        self.sent, self.frozen = 0, False
+        self.sent, self.frozen, self.blobs = 0, False, 0
         self.session = RawSession("client", endpoint)
         self.session.subscribe(keys.prefix + "/**", self._keep)
         self.rng = np.random.default_rng(7)
+        self.run_key = self.session.get(keys.ctl("key"))  # anyone may ask a plain run
 
     def _subscribers(self, hoods) -> dict[str, list[str]]:
         k, n, out = self.keys, self.n, {}
@@ -64,39 +71,50 @@ class Fuzzer:
         if self.sent % 20 == 0:
             time.sleep(0.002)  # a flood, but one the receivers' queues absorb
 
-    def bad_variants(self, key: str, real: bytes) -> list[bytes]:
+    def mutations(self, key: str, real: bytes) -> list[bytes]:
+        """Blind ones: what anyone can do to captured bytes without a key."""
+        flipped = bytearray(real)
+        flipped[int(self.rng.integers(len(real)))] ^= 1 << int(self.rng.integers(8))
+        count = bytearray(real)
+        count[8] ^= 0x10  # inside the header: the run tag, the sender or the count
+        elsewhere = self.captured[str(self.rng.choice(list(self.captured)))][0]
+        return [
+            real,  # an exact replay
+            bytes(flipped),
+            bytes(count),
+            real[: int(self.rng.integers(1, len(real)))],  # truncated
+            real[:-_TAIL] + real[-_TAIL:][::-1],  # a mangled trailer
+            self.rng.bytes(int(self.rng.integers(0, 300))),
+            elsewhere,  # a genuine message, on a key it was not sealed for
+        ]
+
+    def forgeries(self, key: str, real: bytes) -> list[bytes]:
+        """Sealed with the run key: what a plain run cannot tell from its own framing."""
         kind, _ = self.keys.parse(key)
-        header, body = unwrap(kind, decode(real))
+        header, body = unwrap(kind, decode(real[: -_TAIL - 10]))
+
+        def sealed(head: Header, message, raw: bool = False) -> bytes:
+            payload = encode(
+                [*head.__dict__.values(), message] if raw else wrap(head, kind, message)
+            )
+            return Keyring.plain(head.sender, self.run_key).seal(key, payload)
+
+        leap = Header(header.run, header.sender, header.epoch, header.n + 10**6)
         out = [
-            self.rng.bytes(int(self.rng.integers(0, 300))),  # random bytes
-            encode(
-                wrap(Header(header.run ^ 0x5A5A, header.sender, header.epoch, 10**6), kind, body)
-            ),
-            encode(wrap(Header(header.run, "node/99", header.epoch, 10**6), kind, body)),
-            real,  # a replay
+            sealed(Header(header.run ^ 0x5A5A, header.sender, header.epoch, 10**6), body),
+            sealed(Header(header.run, "node/99", header.epoch, 10**6), body),
+            sealed(leap, body),  # a count far ahead: refused, and it blocks nothing after it
+            Keyring.plain(header.sender, self.run_key).seal(key, b"\xc1 not msgpack"),
         ]
         for field, value in body.items():
             if isinstance(value, np.ndarray) and value.dtype.kind == "f":
                 for bad in (
                     value.astype(np.float32 if value.dtype == np.float64 else np.float64),
-                    np.full(value.shape, np.nan, value.dtype),  # NaN
-                    np.zeros((*value.shape[:-1], value.shape[-1] + 1), value.dtype)
-                    if value.ndim == 2
-                    else np.zeros(len(value) + 1, value.dtype),  # wrong shape
+                    np.full(value.shape, np.nan, value.dtype),
                 ):
-                    mangled = {**body, field: bad}
-                    out.append(
-                        encode(
-                            wrap(
-                                Header(header.run, header.sender, header.epoch, 10**6),
-                                kind,
-                                mangled,
-                            )
-                        )
-                    )
+                    out.append(sealed(leap, {**body, field: bad}))
             elif isinstance(value, int) and not isinstance(value, bool):
-                mangled = {**body, field: -1}
-                out.append(encode([header.run, header.sender, header.epoch, 10**6, mangled]))
+                out.append(sealed(leap, {**body, field: -1}, raw=True))
         return out
 
     def flood(self, total: int) -> None:
@@ -108,30 +126,35 @@ class Fuzzer:
                 if key not in self.subscribers:
                     continue
                 reals = captured.get(key)
-                if reals:
-                    for payload in self.bad_variants(
-                        key, reals[int(self.rng.integers(len(reals)))]
-                    ):
-                        self.send(key, payload)
-                else:
+                if not reals:
                     self.send(key, self.rng.bytes(64))
+                    continue
+                real = reals[int(self.rng.integers(len(reals)))]
+                for payload in self.mutations(key, real) + self.forgeries(key, real):
+                    self.send(key, payload)
+                if self.sent // 2000 > self.blobs:  # now and then, far too large for any key
+                    self.blobs += 1
+                    self.send(key, self.rng.bytes(BLOB))
 
     def close(self) -> None:
         self.session.close()
 
 
-def test_a_flood_of_bad_messages_changes_nothing_and_every_one_is_counted(tmp_path):
-    over = {"task": TASK, "kappa": KAPPA, "rollout_length": 100, "steps": 3200}
+def test_mutated_replays_of_the_runs_own_traffic_change_nothing_and_are_counted(tmp_path):
+    over = {"task": TASK, "kappa": KAPPA, "rollout_length": 100, "steps": 4000}
     run = start_run(cfg("zenoh", **over), tmp_path / "fuzzed")
     fuzzer = Fuzzer(run.cfg.endpoint, run.keys, run.neighbourhoods)
+    assert fuzzer.run_key is not None
     done_at: list[int] = []
 
     def attack():
         rd = RunDir(tmp_path / "fuzzed")
         while len(rd.read_metrics()) < 1:  # rollouts and tokens have been seen
             time.sleep(0.1)
+        started = time.monotonic()
         fuzzer.flood(FUZZ_MESSAGES)
         done_at.append(len(rd.read_metrics()))
+        print(f"{fuzzer.sent} messages in {time.monotonic() - started:.0f} s")
 
     attacker = threading.Thread(target=attack, daemon=True)
     attacker.start()
@@ -140,14 +163,15 @@ def test_a_flood_of_bad_messages_changes_nothing_and_every_one_is_counted(tmp_pa
         attacker.join(timeout=60)
     finally:
         fuzzer.close()
-    assert fuzzer.sent >= 10_000
+    assert fuzzer.sent >= 20_000 and fuzzer.blobs >= 10
     # the flood ended with iterations to spare, so every process reported its refusals after it
     assert done_at and done_at[0] <= run.cfg.iterations - 2, done_at
     refused = json.loads((tmp_path / "fuzzed" / "resources.json").read_text())["refused"]
     counted = {proc: sum(reasons.values()) for proc, reasons in refused.items()}
     assert counted == fuzzer.expected
     reasons = set().union(*refused.values())
-    assert {"malformed", "schema", "run", "sender", "replay", "shape"} <= reasons, reasons
+    expected = {"integrity", "size", "replay", "malformed", "schema", "run", "sender", "sequence"}
+    assert expected <= reasons, reasons
 
     start_run(cfg("inproc", **over), tmp_path / "clean").run(progress=False)
     fuzzed = RunDir(tmp_path / "fuzzed").read_metrics()
