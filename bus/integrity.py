@@ -1,5 +1,5 @@
 """Message integrity: every message carries keyed BLAKE2b tags over its key expression, its
-sender, its receiver and its bytes, checked before anything is decoded (docs/design.md,
+sender, its receiver and a hash of its bytes, checked before anything is decoded (docs/design.md,
 "Integrity").
 
 Two kinds of keyring:
@@ -64,12 +64,20 @@ def name_of(code: int) -> str:
     return _NAMES.get(code, f"node/{code}")
 
 
-def _mac(key: bytes, key_expr: str, sender: int, receiver: int, payload: bytes) -> bytes:
-    h = hashlib.blake2b(key=key, digest_size=TAG_BYTES, person=PERSON)
-    h.update(struct.pack("<HH", sender, receiver))
+def _digest(key_expr: str, payload: bytes) -> bytes:
+    """What every tag of a message covers: its key and a 256-bit hash of its bytes, so a
+    message to R receivers hashes its bytes once and MACs 32 bytes R times."""
+    h = hashlib.blake2b(digest_size=32, person=PERSON)
     h.update(key_expr.encode())
     h.update(b"\0")
     h.update(payload)
+    return h.digest()
+
+
+def _mac(key: bytes, digest: bytes, sender: int, receiver: int) -> bytes:
+    h = hashlib.blake2b(key=key, digest_size=TAG_BYTES, person=PERSON)
+    h.update(struct.pack("<HH", sender, receiver))
+    h.update(digest)
     return h.digest()
 
 
@@ -107,16 +115,16 @@ class Keyring:
 
     def seal(self, key_expr: str, payload: bytes) -> bytes:
         """``payload`` with its tags: one for everyone (plain), else one per receiver."""
-        me = code_of(self.me)
+        me, digest = code_of(self.me), _digest(key_expr, payload)
         if self.is_plain:
-            tags = [(EVERYONE, _mac(self.keys["*"], key_expr, me, EVERYONE, payload))]
+            tags = [(EVERYONE, _mac(self.keys["*"], digest, me, EVERYONE))]
         else:
             if key_expr not in self.receivers:
                 raise ValueError(f"{self.me}'s keyring names no receivers of {key_expr}")
             tags = []
             for r in self.receivers[key_expr]:
                 code = code_of(r)
-                tags.append((code, _mac(self._key(r), key_expr, me, code, payload)))
+                tags.append((code, _mac(self._key(r), digest, me, code)))
         if len(tags) > 0xFF:
             raise ValueError(f"{len(tags)} receivers on {key_expr}; at most 255")
         body = b"".join(_ENTRY.pack(code, tag) for code, tag in tags)
@@ -141,7 +149,8 @@ class Keyring:
             key = self.keys.get("*") if self.is_plain else self.keys.get(name)
             if key is None:
                 raise IntegrityError(f"no key shared with {name}")
-            if not hmac.compare_digest(tag, _mac(key, key_expr, sender, code, payload)):
+            expected = _mac(key, _digest(key_expr, payload), sender, code)
+            if not hmac.compare_digest(tag, expected):
                 raise IntegrityError(f"the tag for {self.me} does not match (claims {name})")
             return payload, name
         raise IntegrityError(f"no tag for {self.me} among {count}")
