@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import timeit
+from functools import partial
 
 import numpy as np
 
@@ -75,8 +76,8 @@ def integrity_cost(keys, hoods, key: str, sender: str, payload: bytes, raw: int)
     parts = []
     for name, (ring, reader) in rings.items():
         sealed = ring.seal(key, payload)
-        seal_us = min(timeit.repeat(lambda: ring.seal(key, payload), number=2000, repeat=5))
-        open_us = min(timeit.repeat(lambda: reader.open(key, sealed), number=2000, repeat=5))
+        seal_us = min(timeit.repeat(partial(ring.seal, key, payload), number=2000, repeat=5))
+        open_us = min(timeit.repeat(partial(reader.open, key, sealed), number=2000, repeat=5))
         extra = len(sealed) - len(payload)
         receivers = len(ring.receivers.get(key, [])) if name == "pairwise" else 1
         parts.append(
