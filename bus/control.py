@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +58,26 @@ class Rewind(Exception):
 def ready(position: Position) -> dict:
     """The report a process sends when it has loaded its state for ``position``."""
     return {"iteration": position.iteration, "epoch": position.epoch, "ready": True}
+
+
+class Stall(TimeoutError):
+    """A wait that timed out: what the process waited for, and the processes it waited on
+    (``suspects``: names such as ``node/3``; empty when it cannot tell)."""
+
+    def __init__(self, what: str, suspects: list[str] | tuple[str, ...] = ()):
+        super().__init__(what)
+        self.suspects = list(suspects)
+
+
+def stall_report(position: Position, err: TimeoutError) -> dict:
+    """The report of a process whose wait timed out: the coordinator rewinds the cluster,
+    restarting the suspects, as for a lost process."""
+    suspects = getattr(err, "suspects", [])
+    return {
+        "iteration": position.iteration,
+        "epoch": position.epoch,
+        "stalled": {"what": str(err), "suspects": list(suspects)},
+    }
 
 
 def rewind_from(message: dict) -> Rewind:
@@ -110,11 +131,15 @@ class IterationStore:
         return path
 
 
-def run_role(bus, name: str, me: str, position: Position, start: Callable) -> None:
+def run_role(
+    bus, name: str, me: str, position: Position, start: Callable, stall_wait: float
+) -> None:
     """The life of a simulator or node process. ``start(position)`` loads the process's
     state of ``position.iteration`` and returns what runs it to the end; with a restart
     (epoch > 0) the process reports ready first. A rewind raised while it runs starts it
-    again from the position it names."""
+    again from the position it names. A wait of the running protocol that times out (a
+    ``Stall``: a step's actions or states, a token) is reported, and the process waits up
+    to ``stall_wait`` seconds for the rewind the coordinator answers it with."""
     while True:
         try:
             run = start(position)
@@ -126,3 +151,23 @@ def run_role(bus, name: str, me: str, position: Position, start: Callable) -> No
         except Rewind as rewind:
             print(f"{name}: {rewind}", flush=True)
             position = rewind.position
+        except Stall as err:
+            print(f"{name}: {err}; asking the coordinator to rewind", flush=True)
+            bus.put(bus.keys.report(me), stall_report(Position(bus.epoch, 0), err))
+            position = await_rewind(bus, stall_wait, err)
+            print(f"{name}: rewind to iteration {position.iteration}", flush=True)
+
+
+def await_rewind(bus, timeout: float, stall: TimeoutError) -> Position:
+    """The position of the next rewind; ``stall`` again when none comes in time. A stop
+    ends the process; everything else is of the epoch being abandoned."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            kind, peer, msg = bus.recv(max(0.0, deadline - time.monotonic()))
+        except TimeoutError:
+            raise TimeoutError(f"{stall}, and no rewind came within {timeout:.0f} s") from None
+        if kind == "ctl" and peer == "stop":
+            raise SystemExit("stopped by the coordinator")
+        if kind == "ctl" and peer == "rewind" and msg.get("epoch", -1) > bus.epoch:
+            return Position(msg["epoch"], msg["iteration"])

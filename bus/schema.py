@@ -124,6 +124,7 @@ _FIELDS: dict[str, dict[str, tuple[str | tuple[str, ...], int] | str]] = {
         "refused": "map",
         "epoch": "int",
         "ready": "bool",
+        "stalled": "map",  # a wait that timed out: {"what": str, "suspects": [names]}
     },
     "ctl": {"run": "str", "epoch": "int", "iteration": "int"},
 }

@@ -77,6 +77,13 @@ class LocalCluster:
             proc.wait()
         self.spawn(name, *self._specs[name])
 
+    def kill(self, name: str) -> None:
+        """SIGKILL child ``name`` if it still runs (a stopped process too)."""
+        proc = self.children.get(name)
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
     def check(self, killed_ok: bool = False) -> None:
         """Raise if a child has exited with an error (with the end of its log); with
         ``killed_ok``, a child killed by a signal is left to crash recovery."""

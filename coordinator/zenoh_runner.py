@@ -41,6 +41,12 @@ def _report_check(fields: tuple[str, ...]):
     def check(msg: dict, _header) -> str | None:
         if msg.get("ready"):
             return None
+        if "stalled" in msg:
+            stalled = msg["stalled"]
+            suspects = stalled.get("suspects")
+            if not isinstance(stalled.get("what"), str) or not isinstance(suspects, list):
+                return "a stall report needs what (a string) and suspects (a list)"
+            return None
         missing = [f for f in fields if f not in msg]
         if missing:
             return f"an iteration report needs {missing}"
@@ -255,14 +261,20 @@ class ZenohRunner(BaseRunner):
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         while waiting:
             left = deadline - time.monotonic()
-            _, peer, _ = self._wait_for(
-                "report",
-                None,
-                f"ready from {', '.join(map(str, sorted(waiting)))} (epoch {self.position.epoch})",
-                max(left, 0.0),
-                ready=True,
-                epoch=self.position.epoch,
-            )
+            try:
+                _, peer, _ = self._wait_for(
+                    "report",
+                    None,
+                    f"ready from {', '.join(map(str, sorted(waiting)))} "
+                    f"(epoch {self.position.epoch})",
+                    max(left, 0.0),
+                    ready=True,
+                    epoch=self.position.epoch,
+                )
+            except ProcessLost:
+                # who never got ready is silent: treat it as lost and start over
+                self._stalled(COORDINATOR, {"what": "no ready", "suspects": sorted(
+                    map(str, waiting))})  # fmt: skip
             waiting.discard(ProcessId.from_reporter(peer))
         self.bus.put(self.keys.ctl("start"), {"run": self.keys.run, "epoch": self.position.epoch})
 
@@ -291,14 +303,36 @@ class ZenohRunner(BaseRunner):
         while True:
             self._check()
             if time.monotonic() > deadline:
-                raise TimeoutError(f"coordinator: no {what} within {timeout:.0f} s")
+                message = f"coordinator: no {what} within {timeout:.0f} s"
+                # once the run is under way a silent cluster is rewound, like a lost process
+                raise ProcessLost(message) if self.started else TimeoutError(message)
             try:
                 item = self.bus.recv(0.2)
             except TimeoutError:
                 continue
+            kind, peer, msg = item
+            if kind == "report" and "stalled" in msg:
+                self._stalled(str(ProcessId.from_reporter(peer)), msg["stalled"])
             if want(*item):
                 return item
             self._stash.append(item)
+
+    def _stalled(self, reporter: str, stalled: dict) -> None:
+        """``reporter``'s wait timed out: end the processes it waited on (alive but silent,
+        or they would have answered), so that recovery starts them again, and rewind."""
+        suspects = [p for p in self.expected if str(p) in stalled["suspects"]]
+        for process in suspects:
+            if self.cluster is not None:
+                self.cluster.kill(process.name)
+            deadline = time.monotonic() + self.cfg.startup_timeout_s
+            while time.monotonic() < deadline:  # its liveliness token goes with it
+                with self._alive_lock:
+                    if process not in self.alive:
+                        if process not in self.lost:
+                            self.lost.append(process)
+                        break
+                time.sleep(0.05)
+        raise ProcessLost(f"{reporter} stalled: {stalled['what']}")
 
     # -------------------------------------------------------------- the loop
 

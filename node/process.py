@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bus.control import START, IterationStore, Position, rewind_from, run_role
-from bus.keys import COORDINATOR
+from bus.control import START, IterationStore, Position, Stall, rewind_from, run_role
+from bus.keys import COORDINATOR, SIMULATOR
 from bus.schema import columns_problem, group_problem, token_check
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb
@@ -64,7 +64,7 @@ def run_node(
             learner.load_state_dict(state)
         return _Node(bus, learner, cfg, topology, store, position.iteration).run
 
-    run_role(bus, f"node {agent}", agent, position, start)
+    run_role(bus, f"node {agent}", agent, position, start, cfg.startup_timeout_s)
 
 
 def _state_check(sizes: list[int], last_seq: int, dim: int):
@@ -207,7 +207,7 @@ class _Inbox:
         self.pending: dict[tuple[int, int], dict[int, dict]] = {}
         self.tokens: dict[int, dict] = {}
 
-    def _pump(self, deadline: float, what: str) -> None:
+    def _pump(self, deadline: float, what: str, suspects: tuple[str, ...] = ()) -> None:
         item = self.bus.poll()
         while item is None and self.idle():
             item = self.bus.poll()
@@ -215,7 +215,7 @@ class _Inbox:
             try:
                 item = self.bus.recv(max(0.0, deadline - time.monotonic()))
             except TimeoutError:
-                raise TimeoutError(f"node: waited too long for {what}") from None
+                raise Stall(f"node: waited too long for {what}", suspects) from None
         kind, peer, msg = item
         if kind == "state" and int(peer) in self.hood:
             key = (msg.get("seq"), msg.get("group"))
@@ -232,7 +232,8 @@ class _Inbox:
         key = (seq, group)
         while len(self.pending.get(key, {})) < len(self.hood):
             missing = sorted(self.hood - set(self.pending.get(key, {})))
-            self._pump(deadline, f"step {seq} (env group {group}) states of agents {missing}")
+            what = f"step {seq} (env group {group}) states of agents {missing}"
+            self._pump(deadline, what, (f"{SIMULATOR}/0",))
         return self.pending.pop(key)
 
     def token(self, iteration: int, timeout: float) -> dict:

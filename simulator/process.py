@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus.control import START, IterationStore, Position, rewind_from, run_role
+from bus.control import START, IterationStore, Position, Stall, rewind_from, run_role
 from bus.keys import SIMULATOR
 from bus.schema import columns_problem, group_problem
 from bus.session import Bus
@@ -25,7 +25,7 @@ from simulator.env import make_groups
 SIM_STATE = "sim"  # per-iteration env state files: sim.it<k>.pkl
 
 
-class MissingActionError(TimeoutError):
+class MissingActionError(Stall):
     pass
 
 
@@ -61,7 +61,7 @@ def run_simulator(
 
         return run
 
-    run_role(bus, "simulator", SIMULATOR, position, start)
+    run_role(bus, "simulator", SIMULATOR, position, start, cfg.startup_timeout_s)
 
 
 def _groups(cfg) -> list:
@@ -211,7 +211,8 @@ class _ActionInbox:
         raise MissingActionError(
             f"simulator: no action for step {want[0]} (env group {want[1]}) from agent(s) "
             f"{missing} (keys {', '.join(self.bus.keys.action(i) for i in missing)}) "
-            f"within {timeout:.0f} s"
+            f"within {timeout:.0f} s",
+            suspects=[f"node/{i}" for i in missing],
         )
 
     def _check_stop(self) -> None:

@@ -248,13 +248,15 @@ def test_cluster_assembled_by_hand_completes(tmp_path):
             p.kill()
 
 
-def test_a_node_that_stops_acting_fails_the_step_naming_it(tmp_path):
+def test_a_node_that_stops_acting_fails_the_step_naming_it_once_restarts_run_out(tmp_path):
     run = tmp_path / "stalled"
     cmd = _train_cmd(run, free_endpoint(), 4000) + [
         "--set",
         "step_timeout_s=4",
         "--set",
         "rollout_length=2000",
+        "--set",
+        "max_restarts=0",  # a stall is recovered from like a lost process, up to this
     ]  # one long rollout
     proc = subprocess.Popen(
         cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -276,7 +278,7 @@ def test_a_node_that_stops_acting_fails_the_step_naming_it(tmp_path):
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 1
         assert "no action for step" in err and "agent(s) [5]" in err
-        assert f"safehop/{run.name}/action/5" in err
+        assert f"safehop/{run.name}/action/5" in err and "after 0 restart(s)" in err
         time.sleep(0.5)
         assert processes_of_run(run.name) == []
     finally:

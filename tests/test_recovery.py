@@ -103,6 +103,24 @@ def test_a_hung_node_is_replaced_once_its_lease_runs_out(tmp_path, uninterrupted
     assert_same_run(tmp_path / "hung", uninterrupted)
 
 
+def test_a_node_silent_past_the_step_timeout_is_replaced_before_its_lease_runs_out(
+    tmp_path, uninterrupted, capsys
+):
+    # SIGSTOP: alive but silent for longer than the simulator's 3 s wait for an action,
+    # shorter than the 10 s lease: the simulator reports the stall, naming node 0, and the
+    # coordinator replaces it and rewinds
+    run = start_run(cfg("zenoh", step_timeout_s=3.0, **OVER), tmp_path / "silent")
+    stopped: list[int] = []
+    thread = kill_during_second_rollout(run, "node_0", stopped, signal.SIGSTOP)
+    run.run(progress=False)
+    thread.join(timeout=5)
+    assert stopped and run.restarts == 1
+    sim_log = (tmp_path / "silent" / "logs" / "sim.log").read_text()
+    assert "agent(s) [0]" in sim_log and "asking the coordinator to rewind" in sim_log
+    assert "sim/0 stalled" in capsys.readouterr().err  # the stall, not the lease
+    assert_same_run(tmp_path / "silent", uninterrupted)
+
+
 def test_a_restarted_coordinator_resumes_the_cluster_from_the_run_directory(
     tmp_path, uninterrupted
 ):
