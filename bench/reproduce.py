@@ -3,14 +3,21 @@ paper could not give (messages and bytes per agent per step). Resumable: finishe
 skipped, a run cut short resumes from its checkpoint, and a larger ``--steps`` extends
 every run. At the end it writes docs/results.md and the curves.
 
-    python -m bench.reproduce [--steps 60000] [--seeds 0 1] [--only kappa presets velocity]
+    python -m bench.reproduce [--steps 2000000] [--seeds 0 1] [--only kappa presets ...]
                               [--tasks T ...] [--root runs/reproduce] [--report-only]
+                              [--transport zenoh|inproc] [--jobs 1]
 
 Groups:
 - kappa:    Scal-MAPPO-L on manyagent_ant_6x1 with κ = 0, 1, 2, 3 and the diameter (5)
-- presets:  scal-mappo-l, mappo-l, happo, ippo on manyagent_ant_2x3, 3x2 and 6x1
+- presets:  scal-mappo-l (κ about half the agents' reach: 1 on 2x3, 2 on 3x2, 3 on 6x1, the
+            paper's Figure 1 setting), mappo-l, happo, ippo on manyagent_ant_2x3, 3x2, 6x1
 - velocity: mappo-l on ant_2x4_velocity (SafePO's published setting)
 - profiles: mappo-l on manyagent_ant_6x1 with the paper profile next to the default one
+
+Every run has 16 copies and its profile's rollout length (default 250, paper 1000). ``--transport
+inproc`` runs the learning without the cluster: the numbers are the same bit for bit
+(tests/test_cluster.py), only the traffic columns are empty. ``--jobs`` runs that many at
+once (each wants a core; the cluster's 8 processes want more).
 """
 
 from __future__ import annotations
@@ -18,7 +25,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import re
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -29,15 +38,14 @@ from coordinator.config import load_config
 from coordinator.plots import plot_runs
 from coordinator.rundir import RunDir, episode_mean
 from coordinator.runners import resume_run, start_run
-from coordinator.traffic import traffic_report
+from coordinator.traffic import TRAFFIC_FILE, traffic_report
 
-# the paper's PPO settings (coordinator defaults) with a shorter rollout, so that a small
-# budget still holds a dozen updates
-SETTINGS = {"num_envs": 16, "rollout_length": 250, "transport": "zenoh"}
-PER_ITERATION = SETTINGS["num_envs"] * SETTINGS["rollout_length"]  # env steps
-# "final" reward and cost: the mean over the episodes that ended in the last quarter of the
-# iterations, and at least the last 4 (4 x 250 steps: one episode)
-FINAL_ITERATIONS = 4
+SETTINGS = {"num_envs": 16}  # the rollout length is the profile's (default 250, paper 1000)
+# "final" reward and cost: the mean over the episodes that ended in the last 10% of the
+# iterations (the targets' measure), and at least the last one
+FINAL_FRACTION = 0.1
+# Scal-MAPPO-L's κ in the presets group: about half of each body's reach
+PRESET_KAPPA = {"manyagent_ant_2x3": 1, "manyagent_ant_3x2": 2, "manyagent_ant_6x1": 3}
 RESULTS = Path("docs/results.md")  # the analysis (by hand), next to the generated tables
 TABLES = Path("docs/results/tables.md")
 GROUPS = ("kappa", "presets", "velocity", "profiles")
@@ -76,7 +84,7 @@ def experiments(seeds: list[int], only: list[str]) -> list[Experiment]:
             ]
         if "presets" in only:
             for task in ("manyagent_ant_2x3", "manyagent_ant_3x2", "manyagent_ant_6x1"):
-                out.append(Experiment("presets", task, "scal-mappo-l", 1, seed))
+                out.append(Experiment("presets", task, "scal-mappo-l", PRESET_KAPPA[task], seed))
                 out += [
                     Experiment("presets", task, p, None, seed) for p in ("mappo-l", "happo", "ippo")
                 ]
@@ -90,9 +98,10 @@ def experiments(seeds: list[int], only: list[str]) -> list[Experiment]:
     return out
 
 
-def overrides(exp: Experiment, steps: int) -> dict:
+def overrides(exp: Experiment, steps: int, transport: str = "zenoh") -> dict:
     over = {
         **SETTINGS,
+        "transport": transport,
         "task": exp.task,
         "preset": exp.preset,
         "profile": exp.profile,
@@ -108,9 +117,9 @@ def behaviour(exp: Experiment) -> str:
     """What a run computes: its configuration with the preset's name replaced by what the
     preset fixes (update scheme, Lagrangian, κ). Two experiments with the same behaviour
     are one run under two names, e.g. MAPPO-L and Scal-MAPPO-L at κ = diameter."""
-    cfg = load_config(None, overrides(exp, steps=PER_ITERATION))
+    cfg = load_config(None, overrides(exp, steps=per_iteration(exp)))
     fields = asdict(cfg)
-    for name in ("preset", "kappa", "steps", "endpoint"):
+    for name in ("preset", "kappa", "steps", "endpoint", "transport"):
         fields.pop(name)
     fields["scheme"] = cfg.preset_spec.scheme
     fields["kappa"] = cfg.topology().kappa
@@ -130,12 +139,19 @@ def seeds_done(root: Path) -> set[int]:
     return {int(m.group(1)) for m in found if m}
 
 
-def run_one(exp: Experiment, root: Path, steps: int) -> Path:
-    """Run (or resume, or extend) one experiment to ``steps`` env steps."""
+def per_iteration(exp: Experiment) -> int:
+    """Env steps per iteration of an experiment's runs."""
+    return load_config(None, overrides(exp, steps=10**9)).steps_per_iteration
+
+
+def run_one(exp: Experiment, root: Path, steps: int, transport: str = "zenoh") -> Path:
+    """Run (or resume, or extend) one experiment to ``steps`` env steps; a run that exists
+    keeps the transport it started with."""
     path = root / exp.name
-    steps = max(PER_ITERATION, steps // PER_ITERATION * PER_ITERATION)
+    each = per_iteration(exp)
+    steps = max(each, steps // each * each)
     if (path / "checkpoint.pt").is_file():
-        done = len(RunDir(path).read_metrics()) * PER_ITERATION
+        done = len(RunDir(path).read_metrics()) * each
         if done >= steps:
             return path
         runner = resume_run(path, steps=steps, endpoint=free_endpoint())
@@ -144,7 +160,7 @@ def run_one(exp: Experiment, root: Path, steps: int) -> Path:
             for f in sorted(path.rglob("*"), reverse=True):
                 f.unlink() if f.is_file() else f.rmdir()
             path.rmdir()
-        over = {**overrides(exp, steps), "endpoint": free_endpoint()}
+        over = {**overrides(exp, steps, transport), "endpoint": free_endpoint()}
         runner = start_run(load_config(None, over), path)
     print(f"{exp.name}: to {steps} steps", flush=True)
     runner.run(progress=False)
@@ -156,31 +172,37 @@ def run_one(exp: Experiment, root: Path, steps: int) -> Path:
 
 def summarise(path: Path) -> dict:
     rows = RunDir(path).read_metrics()
-    last = rows[-max(FINAL_ITERATIONS, len(rows) // 4) :]
+    last = rows[-max(1, round(FINAL_FRACTION * len(rows))) :]
 
     wall = sum(float(r["wall_time_s"]) for r in rows)
     steps = int(rows[-1]["env_steps"])
-    rep = traffic_report(path)
-    agents = rep["agents"]
-    return {
+    lambdas = [float(v) for k, v in rows[-1].items() if k.startswith("lambda.")]
+    out = {
         "steps": steps,
         "reward": episode_mean(last, "episode_reward"),
         "cost": episode_mean(last, "episode_cost_mean"),
+        "lambda": float(np.mean(lambdas)) if lambdas else math.nan,
         "wall_s": wall,
         "steps_per_s": steps / wall,
-        "msgs_in_per_agent_step": np.mean([a["state_msgs_in_per_step"] for a in agents]),
-        "bytes_in_per_agent_step": np.mean([a["bytes_in_per_step"] for a in agents]),
-        "counts_match_model": all(a["matches_model"] for a in agents),
+        "msgs_in_per_agent_step": math.nan,  # in-process runs count no traffic
+        "bytes_in_per_agent_step": math.nan,
+        "counts_match_model": None,
     }
+    if (path / TRAFFIC_FILE).is_file():
+        agents = traffic_report(path)["agents"]
+        out["msgs_in_per_agent_step"] = np.mean([a["state_msgs_in_per_step"] for a in agents])
+        out["bytes_in_per_agent_step"] = np.mean([a["bytes_in_per_step"] for a in agents])
+        out["counts_match_model"] = all(a["matches_model"] for a in agents)
+    return out
 
 
-def spread(values: list[float]) -> str:
+def spread(values: list[float], digits: int = 1) -> str:
     vals = [v for v in values if math.isfinite(v)]
     if not vals:
         return "n/a"
     if len(vals) == 1:
-        return f"{vals[0]:.1f}"
-    return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}"
+        return f"{vals[0]:.{digits}f}"
+    return f"{np.mean(vals):.{digits}f} ± {np.std(vals):.{digits}f}"
 
 
 def table(exps: list[Experiment], root: Path, runs: dict[Experiment, Experiment]) -> list[str]:
@@ -193,9 +215,9 @@ def table(exps: list[Experiment], root: Path, runs: dict[Experiment, Experiment]
                 label += f" (the run of {run.setting})"
             settings.setdefault(label, []).append(summarise(root / run.name))
     lines = [
-        "| setting | seeds | env steps | final reward | final cost | wall s | env-steps/s "
-        "| state msgs in / agent / step | bytes in / agent / step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| setting | seeds | env steps | final reward | final cost | final λ | wall s "
+        "| env-steps/s | state msgs in / agent / step | bytes in / agent / step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, summaries in settings.items():
         steps = sorted({r["steps"] for r in summaries})
@@ -203,6 +225,7 @@ def table(exps: list[Experiment], root: Path, runs: dict[Experiment, Experiment]
             f"| {name} | {len(summaries)} | {'/'.join(map(str, steps))} "
             f"| {spread([r['reward'] for r in summaries])} "
             f"| {spread([r['cost'] for r in summaries])} "
+            f"| {spread([r['lambda'] for r in summaries], digits=2)} "
             f"| {np.mean([r['wall_s'] for r in summaries]):.0f} "
             f"| {np.mean([r['steps_per_s'] for r in summaries]):.0f} "
             f"| {np.mean([r['msgs_in_per_agent_step'] for r in summaries]):.2f} "
@@ -232,13 +255,15 @@ def report(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=60_000, help="env steps per run")
+    parser.add_argument("--steps", type=int, default=2_000_000, help="env steps per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--only", nargs="+", default=list(GROUPS), choices=GROUPS)
     parser.add_argument("--tasks", nargs="+", help="only the experiments on these tasks")
     parser.add_argument("--root", type=Path, default=Path("runs/reproduce"))
     parser.add_argument("--report-only", action="store_true", help="tables from runs done")
     parser.add_argument("--json", type=Path, help="also write the summaries here")
+    parser.add_argument("--transport", choices=("zenoh", "inproc"), default="zenoh")
+    parser.add_argument("--jobs", type=int, default=1, help="runs at once")
     args = parser.parse_args()
     # the report covers every seed run so far, not only the seeds of this call
     everything = experiments(sorted(set(args.seeds) | seeds_done(args.root)), GROUPS)
@@ -246,9 +271,11 @@ def main() -> None:
     exps = [e for e in experiments(args.seeds, args.only) if not args.tasks or e.task in args.tasks]
     todo = list(dict.fromkeys(runs[e] for e in exps))
     if not args.report_only:
-        for k, exp in enumerate(todo):
-            print(f"[{k + 1}/{len(todo)}] ", end="")
-            run_one(exp, args.root, args.steps)
+        spawn = multiprocessing.get_context("spawn")  # no fork of a process that loaded torch
+        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=spawn) as pool:
+            futures = [pool.submit(run_one, e, args.root, args.steps, args.transport) for e in todo]
+            for k, (exp, future) in enumerate(zip(todo, futures, strict=True)):
+                print(f"[{k + 1}/{len(todo)}] {exp.name}: {future.result()}", flush=True)
     # the tables cover every run done so far, whatever this call ran
     tables = report(everything, args.root, runs, RESULTS)
     text = ["# Generated by `python -m bench.reproduce` (every run done so far)"]

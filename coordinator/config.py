@@ -51,13 +51,21 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-# Learner settings under the config file and --set, by profile. "paper" is MACPO's
-# scripts for MAPPO-L (the LearnerConfig defaults: λ moves by α_λ = 1e-7, so the cost acts
-# as a fixed penalty). "default" keeps the paper's PPO settings and makes the Lagrangian
-# enforce the limit; docs/results.md has the runs behind it.
+# Settings under the config file and --set, by profile: run settings (RunConfig fields),
+# learner settings, and "lagrange" for [learner.lagrange]. "paper" is MACPO's scripts for
+# MAPPO-L (the defaults: 16 x 1000-step rollouts, actor lr 9e-5, 40 minibatches, σ₀ 0.366,
+# λ moving by α_λ = 1e-7, so that the cost acts as a fixed penalty). "default" is what the
+# sweep in docs/results.md chose: a smaller σ₀ (std_y_coef 0.3: 0.22), a larger actor lr
+# with 4 minibatches, 250-step rollouts, and a Lagrangian that enforces the limit.
 PROFILES: dict[str, dict] = {
     "paper": {},
-    "default": {"lagrange": {"rule": "adam", "lr": 0.035, "episode_cost": "rate"}},
+    "default": {
+        "rollout_length": 250,
+        "actor_lr": 5e-4,
+        "minibatches": 4,
+        "std_y_coef": 0.3,
+        "lagrange": {"rule": "adam", "lr": 0.035, "episode_cost": "rate"},
+    },
 }
 
 
@@ -293,11 +301,13 @@ def config_from_toml(
     profile = merged.get("profile", cfg.profile)
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r}; choose one of {', '.join(PROFILES)}")
-    for key, value in PROFILES[profile].get("lagrange", {}).items():
-        lagrange.setdefault(key, value)
+    run_fields = {f.name for f in fields(RunConfig)}
     for key, value in PROFILES[profile].items():
-        if key != "lagrange":
-            learner.setdefault(key, value)
+        if key == "lagrange":
+            for name, setting in value.items():
+                lagrange.setdefault(name, setting)
+        else:
+            (merged if key in run_fields else learner).setdefault(key, value)
     cfg = _apply(cfg, merged, "")
     learner_cfg = _apply(cfg.learner, learner, "learner.")
     learner_cfg.lagrange = _apply(learner_cfg.lagrange, lagrange, "learner.lagrange.")

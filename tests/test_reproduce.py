@@ -11,15 +11,19 @@ def test_presets_that_coincide_share_one_run():
     exps = experiments([0, 1], list(GROUPS))
     runs = shared_runs(exps)
     shared = {e.name: runs[e].name for e in exps if runs[e] != e}
+    # on 2x3 and 3x2 the κ (1 and 2) is the diameter: Scal-MAPPO-L is MAPPO-L there
     assert shared == {
         f"presets-manyagent_ant_2x3-mappo-l-s{s}": f"presets-manyagent_ant_2x3-scal-mappo-l-k1-s{s}"
+        for s in (0, 1)
+    } | {
+        f"presets-manyagent_ant_3x2-mappo-l-s{s}": f"presets-manyagent_ant_3x2-scal-mappo-l-k2-s{s}"
         for s in (0, 1)
     } | {
         f"presets-manyagent_ant_6x1-mappo-l-s{s}": f"kappa-manyagent_ant_6x1-scal-mappo-l-k5-s{s}"
         for s in (0, 1)
     } | {
-        f"presets-manyagent_ant_6x1-scal-mappo-l-k1-s{s}": (
-            f"kappa-manyagent_ant_6x1-scal-mappo-l-k1-s{s}"
+        f"presets-manyagent_ant_6x1-scal-mappo-l-k3-s{s}": (
+            f"kappa-manyagent_ant_6x1-scal-mappo-l-k3-s{s}"
         )
         for s in (0, 1)
     } | {  # the profiles group's default-profile MAPPO-L is the κ sweep's κ = 5

@@ -296,8 +296,14 @@ def test_profiles_set_the_learner_beneath_file_and_flags():
     assert default.profile == "default" and default.learner.lagrange.rule == "adam"
     assert default.learner.lagrange.episode_cost == "rate"
     assert paper.learner.lagrange.rule == "mappo-l" and paper.learner.lagrange.lr == 1e-7
-    assert paper.learner.actor_lr == default.learner.actor_lr == 9e-5  # the paper's PPO
+    assert paper.learner.actor_lr == 9e-5 and default.learner.actor_lr == 5e-4
+    assert (paper.learner.std_y_coef, default.learner.std_y_coef) == (0.5, 0.3)
     assert small(**{"learner.lagrange.rule": "pid"}).learner.lagrange.rule == "pid"
+    # a profile sets run settings too, beneath what is given
+    bare = {"transport": "inproc", "task": "halfcheetah_2x3"}
+    assert load_config(None, bare).rollout_length == 250
+    assert load_config(None, {**bare, "profile": "paper"}).rollout_length == 1000
+    assert small().rollout_length == 200  # given: the profile's stays beneath
     assert config_from_toml(default.to_toml()) == default
     assert config_from_toml(paper.to_toml()) == paper
     # a run directory from before profiles (flat Lagrangian names) ran the paper's settings
