@@ -26,17 +26,26 @@ from coordinator.plots import plot_runs
 from coordinator.rundir import RunDir, episode_mean
 from coordinator.runners import resume_run, start_run
 
+# the point the sweep starts from: the paper's PPO settings with the adam λ rule and J_c
+# from the cost rate (the default profile before this sweep), 16 x 250-step rollouts. It
+# is spelled out, so that the variants stay what they were when the default changes.
 BASE = {
     "task": "manyagent_ant_6x1",
     "preset": "mappo-l",
     "transport": "inproc",
     "num_envs": 16,
     "rollout_length": 250,
+    "learner.actor_lr": 9e-5,
+    "learner.minibatches": 40,
+    "learner.std_y_coef": 0.5,
+    "learner.lagrange.rule": "adam",
+    "learner.lagrange.lr": 0.035,
+    "learner.lagrange.episode_cost": "rate",
 }
-# name -> overrides of BASE and the default profile; "default" is the profile as it is
+# name -> overrides of BASE. lr5e-4-mb4-std0.3 became the default profile.
 VARIANTS: dict[str, dict] = {
-    "default": {},
-    "paper": {"profile": "paper"},
+    "base": {},
+    "paper": {"profile": "paper", **{k: None for k in BASE if k.startswith("learner.")}},
     "lr3e-4-mb4": {"learner.actor_lr": 3e-4, "learner.minibatches": 4},
     "lr5e-4-mb1": {
         "learner.actor_lr": 5e-4,
@@ -143,9 +152,13 @@ def report(names: list[str], seeds: list[int], root: Path, out: Path) -> str:
                 continue
             dirs.append(path)
             s = summarise(path)
-            over = ", ".join(f"{k.removeprefix('learner.')}={v}" for k, v in VARIANTS[name].items())
+            over = ", ".join(
+                f"{k.removeprefix('learner.')}={v}"
+                for k, v in VARIANTS[name].items()
+                if v is not None
+            )
             lines.append(
-                f"| {name} | {over or '(the default profile)'} | {seed} | {s['steps']} "
+                f"| {name} | {over or '(the base)'} | {seed} | {s['steps']} "
                 f"| {s['reward']:.1f} | {s['cost']:.1f} | {s['lambda']:.2f} "
                 f"| {s['sigma']:.3f} | {s['steps_per_s']:.0f} |"
             )
