@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from bus.schema import size_limits
-from node.config import LEGACY_LAGRANGE_KEYS, LearnerConfig
+from node.config import LEARNER_TABLES, LEGACY_LAGRANGE_KEYS, LearnerConfig
 from simulator.catalog import Topology, make_topology
 from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS, make_graph
@@ -28,7 +28,7 @@ class ConfigError(ValueError):
 class Preset:
     """A named baseline: how agents update (``scheme``: sequential, passing the factor M
     along the token, or simultaneous), the actor-update rule (``update``, a name in
-    node/update.py), and κ (None: the user's κ; "diameter": the graph diameter, i.e. a
+    node/rules.py), and κ (None: the user's κ; "diameter": the graph diameter, i.e. a
     global view)."""
 
     scheme: str
@@ -48,6 +48,7 @@ PRESETS: dict[str, Preset] = {
     "happo": Preset("sequential", "ppo", "diameter", "sequential updates, no Lagrangian"),
     "mappo": Preset("simultaneous", "ppo", "diameter", "simultaneous updates, global view"),
     "ippo": Preset("simultaneous", "ppo", 0, "simultaneous updates, local view"),
+    "hatrpo": Preset("sequential", "hatrpo", "diameter", "sequential trust-region steps"),
 }
 
 
@@ -224,11 +225,12 @@ class RunConfig:
         top = {k: v for k, v in asdict(self).items() if k != "learner"}
         lines = [f"{k} = {_toml_value(v)}" for k, v in top.items() if v is not None]
         learner = asdict(self.learner)
-        lagrange = learner.pop("lagrange")
+        tables = {name: learner.pop(name) for name in LEARNER_TABLES}
         lines += ["", "[learner]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in learner.items()]
-        lines += ["", "[learner.lagrange]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in lagrange.items()]
+        for name, table in tables.items():
+            lines += ["", f"[learner.{name}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
         return "\n".join(lines) + "\n"
 
 
@@ -273,7 +275,8 @@ def config_from_toml(
             raise ConfigError(f"{where} is not valid TOML: {err}") from None
     merged = {k: v for k, v in data.items() if k != "learner"}
     learner = dict(data.get("learner", {}))
-    lagrange = dict(learner.pop("lagrange", {}))
+    tables = {name: dict(learner.pop(name, {})) for name in LEARNER_TABLES}
+    lagrange = tables["lagrange"]
     # run directories from before update rules recorded `lagrangian`, which the preset
     # always overrode: what ran follows from the preset
     learner.pop("lagrangian", None)
@@ -285,8 +288,9 @@ def config_from_toml(
                 "learner.lagrangian is gone: the preset chooses the update rule "
                 "(mappo-l and scal-mappo-l are Lagrangian, happo is not)"
             )
-        if key.startswith("learner.lagrange."):
-            lagrange[key.removeprefix("learner.lagrange.")] = value
+        table = next((t for t in LEARNER_TABLES if key.startswith(f"learner.{t}.")), None)
+        if table is not None:
+            tables[table][key.removeprefix(f"learner.{table}.")] = value
         elif key.startswith("learner."):
             learner[key.removeprefix("learner.")] = value
         else:
@@ -303,14 +307,15 @@ def config_from_toml(
         raise ConfigError(f"unknown profile {profile!r}; choose one of {', '.join(PROFILES)}")
     run_fields = {f.name for f in fields(RunConfig)}
     for key, value in PROFILES[profile].items():
-        if key == "lagrange":
+        if key in LEARNER_TABLES:
             for name, setting in value.items():
-                lagrange.setdefault(name, setting)
+                tables[key].setdefault(name, setting)
         else:
             (merged if key in run_fields else learner).setdefault(key, value)
     cfg = _apply(cfg, merged, "")
     learner_cfg = _apply(cfg.learner, learner, "learner.")
-    learner_cfg.lagrange = _apply(learner_cfg.lagrange, lagrange, "learner.lagrange.")
+    for name, values in tables.items():
+        setattr(learner_cfg, name, _apply(getattr(learner_cfg, name), values, f"learner.{name}."))
     cfg = replace(cfg, learner=learner_cfg)
     _check_types(cfg)
     return _with_preset_update(cfg, "update" in learner).validate()
@@ -335,12 +340,13 @@ def _check_types(cfg: RunConfig) -> None:
         value = getattr(cfg, name)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
             raise ConfigError(f"{name} must be an integer, got {value!r}")
-    targets = ((cfg, ""), (cfg.learner, "learner."), (cfg.learner.lagrange, "learner.lagrange."))
+    targets = [(cfg, ""), (cfg.learner, "learner.")]
+    targets += [(getattr(cfg.learner, t), f"learner.{t}.") for t in LEARNER_TABLES]
     for target, prefix in targets:
         defaults = type(target)()
         for f in fields(target):
             value, default = getattr(target, f.name), getattr(defaults, f.name)
-            if f.name in ("learner", "lagrange") or value is None or default is None:
+            if f.name in ("learner", *LEARNER_TABLES) or value is None or default is None:
                 continue
             if (
                 isinstance(default, bool) != isinstance(value, bool)

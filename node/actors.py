@@ -73,6 +73,19 @@ class GaussianActor(nn.Module):
         """Entropy of the Gaussian (the same for every state)."""
         return (self.log_std() + 0.5 + _HALF_LOG_2PI).sum()
 
+    @torch.no_grad()
+    def snapshot(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy at ``obs`` as it is now (mean, log σ), to measure a step against."""
+        return self.mean(obs), self.log_std()
+
+    def kl_from(self, old: tuple[torch.Tensor, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+        """KL(π_old ‖ π) per state, summed over action dimensions (analytic)."""
+        old_mean, old_log_std = old
+        mean, log_std = self.mean(obs), self.log_std()
+        var_ratio = torch.exp(2 * (old_log_std - log_std))
+        shift = ((mean - old_mean) * torch.exp(-log_std)).square()
+        return 0.5 * (var_ratio + shift - 1).sum(-1) + (log_std - old_log_std).sum()
+
 
 def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     z = (x - mean) * torch.exp(-log_std)
@@ -102,6 +115,16 @@ class CategoricalActor(nn.Module):
         """The mean entropy over the states given."""
         log_p = torch.log_softmax(self.logits(obs), dim=-1)
         return -(log_p.exp() * log_p).sum(-1).mean()
+
+    @torch.no_grad()
+    def snapshot(self, obs: torch.Tensor) -> torch.Tensor:
+        """The policy at ``obs`` as it is now (log-probabilities)."""
+        return torch.log_softmax(self.logits(obs), dim=-1)
+
+    def kl_from(self, old: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """KL(π_old ‖ π) per state."""
+        log_p = torch.log_softmax(self.logits(obs), dim=-1)
+        return (old.exp() * (old - log_p)).sum(-1)
 
 
 Actor = GaussianActor | CategoricalActor

@@ -8,7 +8,9 @@ from dataclasses import dataclass, field
 LAGRANGE_RULES = ("mappo-l", "adam", "pid")
 EPISODE_COSTS = ("episodes", "rate")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
-UPDATE_RULE_NAMES = ("ppo", "ppo-lag")
+UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo")
+# the learner's nested tables, [learner.NAME] in a config file
+LEARNER_TABLES = ("lagrange", "trust_region")
 # flat [learner] names of the Lagrangian settings before they had a table of their own
 LEGACY_LAGRANGE_KEYS = {
     "lagrange_rule": "rule",
@@ -52,6 +54,32 @@ class LagrangeConfig:
 
 
 @dataclass
+class TrustRegionConfig:
+    """The trust-region step ([learner.trust_region]; docs/algorithm.md). Defaults are
+    HARL's HATRPO: the KL bound, conjugate gradient, the Fisher damping, the line search."""
+
+    kl_threshold: float = 0.01  # δ: the mean KL(π_old ‖ π_new) a step may reach
+    cg_iterations: int = 10
+    cg_residual_tol: float = 1e-10
+    damping: float = 0.1  # added to the Fisher matrix: (F + damping·I) v
+    line_search_steps: int = 10
+    accept_ratio: float = 0.5  # the improvement a step must reach, over its expected one
+    backtrack: float = 0.8  # each rejected step is shrunk by this
+
+    def validate(self) -> None:
+        for name in ("kl_threshold", "cg_residual_tol", "damping"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"learner.trust_region.{name} must be > 0")
+        for name in ("cg_iterations", "line_search_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"learner.trust_region.{name} must be >= 1")
+        if not 0 < self.backtrack < 1 or not 0 <= self.accept_ratio <= 1:
+            raise ValueError(
+                "learner.trust_region.backtrack must lie in (0, 1) and accept_ratio in [0, 1]"
+            )
+
+
+@dataclass
 class LearnerConfig:
     """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (docs/algorithm.md)."""
 
@@ -73,6 +101,7 @@ class LearnerConfig:
     update: str = "ppo-lag"  # the actor-update rule; a preset sets it
     cost_limit: float = 25.0  # on the episode cost (sum of per-step costs over an episode)
     lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)
+    trust_region: TrustRegionConfig = field(default_factory=TrustRegionConfig)
 
     def validate(self) -> None:
         positive = ("actor_lr", "critic_lr", "gamma", "max_grad_norm", "std_x_coef", "std_y_coef")
@@ -90,3 +119,4 @@ class LearnerConfig:
                 f"choose one of {', '.join(UPDATE_RULE_NAMES)}"
             )
         self.lagrange.validate()
+        self.trust_region.validate()

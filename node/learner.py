@@ -16,7 +16,8 @@ from torch import nn
 from node.actors import make_actor, mlp
 from node.algo import LagrangeMultiplier, RunningNorm, gae
 from node.config import LearnerConfig
-from node.update import Batch, make_update_rule
+from node.rules import make_update_rule
+from node.update import Batch
 from simulator.interface import ActionSpace, Box, Discrete
 
 

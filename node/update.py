@@ -1,7 +1,8 @@
 """Actor-update rules: how one agent turns its batch and the sequential factor M into a new
 policy. PPO-clip is the base; a variant overrides the hooks it changes (the way OmniSafe's
-``PPOLag(PPO)`` does). A new rule is a class here (or in its own module) and one line in
-``UPDATE_RULES``; its name goes in ``node.config.UPDATE_RULE_NAMES``.
+``PPOLag(PPO)`` does). A new rule is a class here or in its own module (the trust-region
+ones: node/trust_region.py) and one line in node/rules.py's ``UPDATE_RULES``; its name
+goes in ``node.config.UPDATE_RULE_NAMES``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import torch
 from torch import nn
 
 from node.algo import LagrangeMultiplier, clipped_surrogate, normalize_advantages
-from node.config import UPDATE_RULE_NAMES, LearnerConfig
+from node.config import LearnerConfig
 
 
 @dataclass
@@ -121,11 +122,3 @@ class PPOLagrangian(PPOClip):
 
     def after_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
         lagrange.iteration_step(batch.episode_cost, self.cfg.cost_limit)
-
-
-UPDATE_RULES: dict[str, type[PPOClip]] = {rule.name: rule for rule in (PPOClip, PPOLagrangian)}
-assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES, "node.config.UPDATE_RULE_NAMES is out of date"
-
-
-def make_update_rule(cfg: LearnerConfig) -> PPOClip:
-    return UPDATE_RULES[cfg.update](cfg)

@@ -43,8 +43,9 @@ def test_learning_beats_a_broken_learner(tmp_path):
     """scal-mappo-l raises the episode reward above the untrained policy's; with actor lr 0
     (a learner that cannot learn) the same margin is not reached."""
 
-    def rewards(lr, name):
-        cfg = small(steps=10 * 800, **{"learner.actor_lr": lr, "learner.entropy_coef": 0.0})
+    def rewards(lr, name):  # the paper profile's σ₀, which the margin was set for
+        over = {"learner.actor_lr": lr, "learner.entropy_coef": 0.0, "profile": "paper"}
+        cfg = small(steps=10 * 800, **over)
         rows = start_run(cfg, tmp_path / name).run(progress=False)
         return np.array([r["episode_reward"] for r in rows])
 

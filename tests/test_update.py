@@ -7,7 +7,9 @@ import torch
 from node.actors import GaussianActor
 from node.algo import LagrangeMultiplier
 from node.config import UPDATE_RULE_NAMES, LearnerConfig
-from node.update import UPDATE_RULES, Batch, PPOClip, PPOLagrangian, make_update_rule
+from node.rules import UPDATE_RULES, make_update_rule
+from node.trust_region import HATRPO
+from node.update import Batch, PPOClip, PPOLagrangian
 
 N, OBS, ACT = 64, 5, 2
 
@@ -40,7 +42,8 @@ def _run(rule, lagrange: LagrangeMultiplier, factor=None) -> tuple[np.ndarray, d
 
 
 def test_registry_names_every_rule_once():
-    assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES == ("ppo", "ppo-lag")
+    assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES == ("ppo", "ppo-lag", "hatrpo")
+    assert isinstance(make_update_rule(LearnerConfig(update="hatrpo")), HATRPO)
     assert isinstance(make_update_rule(LearnerConfig(update="ppo-lag")), PPOLagrangian)
     assert type(make_update_rule(LearnerConfig(update="ppo"))) is PPOClip
     with pytest.raises(ValueError, match="learner.update 'trpo' is unknown"):

@@ -1,0 +1,121 @@
+"""The trust-region rules (node/trust_region.py): conjugate gradient, the Fisher-vector
+product, a HATRPO step that keeps the KL bound, and the hatrpo preset end to end: the Zenoh
+cluster equals the in-process trainer bit for bit, and a resumed run equals an unbroken one."""
+
+import numpy as np
+import pytest
+import torch
+
+from coordinator.rundir import RunDir
+from coordinator.runners import resume_run, start_run
+from node.actors import CategoricalActor, GaussianActor
+from node.algo import LagrangeMultiplier
+from node.config import LearnerConfig
+from node.trust_region import HATRPO, conjugate_gradient, fisher_vector_product, flat, set_flat
+from tests.cluster_util import cfg, deterministic
+from tests.test_update import ACT, OBS, N, _batch
+
+
+def test_conjugate_gradient_solves_a_symmetric_positive_definite_system():
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(12, 12, generator=g, dtype=torch.float64)
+    a = q @ q.T + 12 * torch.eye(12, dtype=torch.float64)
+    b = torch.randn(12, generator=g, dtype=torch.float64)
+    x = conjugate_gradient(lambda v: a @ v, b, iterations=12, tol=1e-20)
+    assert torch.allclose(a @ x, b, atol=1e-9)
+    assert torch.allclose(x, torch.linalg.solve(a, b), atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "categorical"])
+def test_the_fisher_vector_product_is_the_hessian_of_the_kl(kind):
+    """(F v) against central differences of ∇KL(π_now ‖ π_θ) along v."""
+    torch.manual_seed(0)
+    cfg = LearnerConfig(hidden=8)
+    actor = GaussianActor(OBS, ACT, cfg) if kind == "gaussian" else CategoricalActor(OBS, 4, cfg)
+    actor.double()
+    obs = torch.randn(32, OBS, dtype=torch.float64)
+    with torch.no_grad():  # away from the zero-mean start, where the mean head is tiny
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    params = list(actor.parameters())
+    start = flat(params).detach().clone()
+    now = actor.snapshot(obs)
+    v = torch.randn(start.numel(), dtype=torch.float64)
+    fv = fisher_vector_product(actor, obs, damping=0.0)(v)
+
+    def kl_grad(at):
+        set_flat(actor, at)
+        return flat(torch.autograd.grad(actor.kl_from(now, obs).mean(), params))
+
+    eps = 1e-5
+    numeric = (kl_grad(start + eps * v) - kl_grad(start - eps * v)) / (2 * eps)
+    set_flat(actor, start)
+    assert torch.allclose(fv, numeric, rtol=1e-4, atol=1e-7)
+    damped = fisher_vector_product(actor, obs, damping=0.1)(v)
+    assert torch.allclose(damped, fv + 0.1 * v, atol=1e-10)
+
+
+@pytest.mark.parametrize("delta", [0.01, 0.001])
+def test_a_hatrpo_step_improves_the_surrogate_within_the_kl_bound(delta):
+    cfg = LearnerConfig(update="hatrpo")
+    cfg.trust_region.kl_threshold = delta
+    rule = HATRPO(cfg)
+    torch.manual_seed(0)
+    actor = GaussianActor(OBS, ACT, cfg)
+    batch = _batch()
+    # the old log-probabilities are the actor's own, as after a real rollout
+    batch.logp = actor.log_prob(batch.obs, batch.actions).detach()
+    old = actor.snapshot(batch.obs)
+    before = [p.detach().clone() for p in actor.parameters()]
+    factor = np.random.default_rng(3).uniform(0.8, 1.2, N)
+    ratio, stats = rule.update(actor, None, batch, factor, [], LagrangeMultiplier(0.0))
+    kl = float(actor.kl_from(old, batch.obs).mean().detach())
+    assert stats["step_accepted"] == 1.0 and 0 < kl <= delta and stats["kl"] == pytest.approx(kl)
+    assert any(not torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+    with torch.no_grad():
+        r = torch.exp(actor.log_prob(batch.obs, batch.actions) - batch.logp)
+    assert np.allclose(ratio, r.numpy())
+    m = torch.tensor(factor, dtype=torch.float32)
+    adv = (batch.reward_advantage - batch.reward_advantage.mean()) / (
+        batch.reward_advantage.std(ddof=1) + 1e-8
+    )
+    improved = float((m * r * torch.tensor(adv, dtype=torch.float32)).mean())
+    assert improved > float((m * torch.tensor(adv, dtype=torch.float32)).mean())
+
+
+def test_a_batch_without_signal_leaves_the_policy_as_it_was():
+    cfg = LearnerConfig(update="hatrpo")
+    torch.manual_seed(0)
+    actor = GaussianActor(OBS, ACT, cfg)
+    batch = _batch()
+    batch.logp = actor.log_prob(batch.obs, batch.actions).detach()
+    batch.reward_advantage[:] = 1.5  # normalised: all zero, so no gradient and no direction
+    before = [p.detach().clone() for p in actor.parameters()]
+    _, stats = HATRPO(cfg).update(actor, None, batch, None, [], LagrangeMultiplier(0.0))
+    assert stats["step_accepted"] == 0.0 and stats["kl"] == 0.0
+    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+
+
+HATRPO_RUN = {"preset": "hatrpo", "task": "manyagent_ant_3x2", "rollout_length": 100}
+
+
+@pytest.mark.cluster
+def test_hatrpo_on_the_cluster_equals_in_process(tmp_path):
+    runs = {}
+    for transport in ("inproc", "zenoh"):
+        start_run(cfg(transport, steps=1200, **HATRPO_RUN), tmp_path / transport).run(
+            progress=False
+        )
+        runs[transport] = deterministic(RunDir(tmp_path / transport).read_metrics())
+    assert runs["inproc"] == runs["zenoh"]
+    assert {r["step_accepted.0"] for r in runs["inproc"]} <= {"0.0", "1.0"}
+
+
+def test_hatrpo_resumed_equals_unbroken(tmp_path):
+    whole = start_run(cfg("inproc", steps=1200, **HATRPO_RUN), tmp_path / "whole")
+    whole.run(progress=False)
+    cut = start_run(cfg("inproc", steps=800, **HATRPO_RUN), tmp_path / "cut")
+    cut.run(progress=False)
+    resume_run(tmp_path / "cut", steps=1200).run(progress=False)
+    got = deterministic(RunDir(tmp_path / "cut").read_metrics())
+    assert got == deterministic(RunDir(tmp_path / "whole").read_metrics())
