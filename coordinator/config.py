@@ -49,6 +49,8 @@ PRESETS: dict[str, Preset] = {
     "mappo": Preset("simultaneous", "ppo", "diameter", "simultaneous updates, global view"),
     "ippo": Preset("simultaneous", "ppo", 0, "simultaneous updates, local view"),
     "hatrpo": Preset("sequential", "hatrpo", "diameter", "sequential trust-region steps"),
+    "macpo": Preset("sequential", "macpo", "diameter", "sequential constrained (CPO) steps"),
+    "scal-macpo": Preset("sequential", "macpo", None, "κ-hop MACPO"),
 }
 
 

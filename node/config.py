@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 LAGRANGE_RULES = ("mappo-l", "adam", "pid")
 EPISODE_COSTS = ("episodes", "rate")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
-UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo")
+UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo")
 # the learner's nested tables, [learner.NAME] in a config file
-LEARNER_TABLES = ("lagrange", "trust_region")
+LEARNER_TABLES = ("lagrange", "trust_region", "cpo")
 # flat [learner] names of the Lagrangian settings before they had a table of their own
 LEGACY_LAGRANGE_KEYS = {
     "lagrange_rule": "rule",
@@ -80,6 +80,29 @@ class TrustRegionConfig:
 
 
 @dataclass
+class CPOConfig:
+    """MACPO's constrained step ([learner.cpo]; docs/algorithm.md). Defaults are MACPO's
+    scripts/train_mujoco.sh; conjugate gradient and the damping come from
+    [learner.trust_region]."""
+
+    kl_threshold: float = 0.0065  # δ
+    line_search_steps: int = 10
+    line_search_fraction: float = 0.5  # try i takes fraction_coef · line_search_fraction^i
+    fraction_coef: float = 0.27
+    max_step_norm: float = 0.5  # a longer step is scaled down to this norm first
+    eps: float = 1e-8  # the reference's guard in its divisions
+
+    def validate(self) -> None:
+        for name in ("kl_threshold", "fraction_coef", "max_step_norm", "eps"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"learner.cpo.{name} must be > 0")
+        if self.line_search_steps < 1 or not 0 < self.line_search_fraction < 1:
+            raise ValueError(
+                "learner.cpo.line_search_steps must be >= 1 and line_search_fraction in (0, 1)"
+            )
+
+
+@dataclass
 class LearnerConfig:
     """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (docs/algorithm.md)."""
 
@@ -102,6 +125,7 @@ class LearnerConfig:
     cost_limit: float = 25.0  # on the episode cost (sum of per-step costs over an episode)
     lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)
     trust_region: TrustRegionConfig = field(default_factory=TrustRegionConfig)
+    cpo: CPOConfig = field(default_factory=CPOConfig)
 
     def validate(self) -> None:
         positive = ("actor_lr", "critic_lr", "gamma", "max_grad_norm", "std_x_coef", "std_y_coef")
@@ -120,3 +144,4 @@ class LearnerConfig:
             )
         self.lagrange.validate()
         self.trust_region.validate()
+        self.cpo.validate()

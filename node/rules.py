@@ -4,11 +4,11 @@ in ``node.config.UPDATE_RULE_NAMES`` (read without torch) and a preset names it.
 from __future__ import annotations
 
 from node.config import UPDATE_RULE_NAMES, LearnerConfig
-from node.trust_region import HATRPO
+from node.trust_region import HATRPO, MACPO
 from node.update import PPOClip, PPOLagrangian
 
 UPDATE_RULES: dict[str, type[PPOClip]] = {
-    rule.name: rule for rule in (PPOClip, PPOLagrangian, HATRPO)
+    rule.name: rule for rule in (PPOClip, PPOLagrangian, HATRPO, MACPO)
 }
 assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES, "node.config.UPDATE_RULE_NAMES is out of date"
 

@@ -36,6 +36,23 @@ class Batch:
     def __len__(self) -> int:
         return len(self.logp)
 
+    @staticmethod
+    def rows(batch: Batch, idx: torch.Tensor) -> Batch:
+        """The samples ``idx`` of ``batch`` (its episode cost kept)."""
+        pick = idx.numpy()
+        return Batch(
+            batch.obs[idx],
+            batch.actions[idx],
+            batch.logp[idx],
+            batch.reward_advantage[pick],
+            batch.reward_return[pick],
+            batch.cost_advantage[pick],
+            batch.cost_return[pick],
+            batch.reward_value[pick],
+            batch.cost_value[pick],
+            batch.episode_cost,
+        )
+
 
 class PPOClip:
     """PPO-clip on the reward advantage: maximise E[M · min(r A, clip(r, 1±ε) A)] plus the

@@ -11,7 +11,15 @@ from coordinator.runners import resume_run, start_run
 from node.actors import CategoricalActor, GaussianActor
 from node.algo import LagrangeMultiplier
 from node.config import LearnerConfig
-from node.trust_region import HATRPO, conjugate_gradient, fisher_vector_product, flat, set_flat
+from node.trust_region import (
+    HATRPO,
+    MACPO,
+    conjugate_gradient,
+    cpo_step,
+    fisher_vector_product,
+    flat,
+    set_flat,
+)
 from tests.cluster_util import cfg, deterministic
 from tests.test_update import ACT, OBS, N, _batch
 
@@ -116,6 +124,90 @@ def test_hatrpo_resumed_equals_unbroken(tmp_path):
     whole.run(progress=False)
     cut = start_run(cfg("inproc", steps=800, **HATRPO_RUN), tmp_path / "cut")
     cut.run(progress=False)
+    resume_run(tmp_path / "cut", steps=1200).run(progress=False)
+    got = deterministic(RunDir(tmp_path / "cut").read_metrics())
+    assert got == deterministic(RunDir(tmp_path / "whole").read_metrics())
+
+
+# --- MACPO: CPO's dual on constructed g, b, c with H = I (so u = g, v = b), δ = 0.5
+
+E1, E2 = (
+    torch.tensor([1.0, 0.0], dtype=torch.float64),
+    torch.tensor([0.0, 1.0], dtype=torch.float64),
+)
+
+
+def solve(g, b, c, delta=0.5):
+    return cpo_step(g, b, g, b, c, delta, eps=1e-8)
+
+
+def test_cpo_with_the_constraint_inactive_takes_the_trust_region_step():
+    sol = solve(E1, E2, c=-2.0)  # feasible, and the boundary lies outside the trust region
+    assert sol.case == 3 and sol.nu == 0.0 and sol.lam == pytest.approx(1.0)
+    assert torch.allclose(sol.step, E1, atol=1e-7)  # ½|x|² = δ along g
+    plain = solve(E1, torch.zeros(2, dtype=torch.float64), c=-1.0)  # no cost gradient
+    assert plain.case == 4 and torch.allclose(plain.step, E1, atol=1e-7)
+
+
+def test_cpo_infeasible_beyond_reach_recovers_along_the_cost_gradient_only():
+    sol = solve(E1, E2, c=2.0)  # bᵀx + 2 ≤ 0 needs |x| ≥ 2, the trust region has |x| ≤ 1
+    assert sol.case == 0 and sol.lam == 0.0 and sol.nu == pytest.approx(1.0)
+    assert torch.allclose(sol.step, -E2, atol=1e-7)  # √(2δ/s) against b
+
+
+def test_cpo_infeasible_within_reach_lands_on_both_boundaries():
+    sol = solve(E1, E2, c=0.5)
+    # by hand: A = q − r²/s = 1, B = 2δ − c²/s = 0.75, λ = √(A/B) = 1.1547,
+    # ν = (λc − r)/s = 0.5774, x = (g − νb)/λ = (0.866, −0.5)
+    assert sol.case == 1
+    assert sol.lam == pytest.approx(2 / np.sqrt(3), rel=1e-6)
+    assert sol.nu == pytest.approx(1 / np.sqrt(3), rel=1e-6)
+    assert torch.allclose(sol.step, torch.tensor([np.sqrt(3) / 2, -0.5], dtype=torch.float64))
+    assert float(E2 @ sol.step) + 0.5 == pytest.approx(0.0, abs=1e-6)  # on the constraint
+    assert 0.5 * float(sol.step @ sol.step) == pytest.approx(0.5, rel=1e-6)  # on the KL bound
+
+
+def test_cpo_feasible_with_the_boundary_in_reach_keeps_to_the_safe_side():
+    g = torch.tensor([1.0, 1.0], dtype=torch.float64) / np.sqrt(2)  # reward and cost aligned
+    sol = solve(g, E2, c=-0.5)
+    # the unconstrained step g would reach x₂ = 0.707 > 0.5; by hand (KKT on the unit
+    # disk): x = (0.866, 0.5), λ = 0.8165, ν = 0.2989
+    assert sol.case == 2
+    assert sol.lam == pytest.approx(np.sqrt(2 / 3), rel=1e-6)
+    assert sol.nu == pytest.approx(1 / np.sqrt(2) - np.sqrt(2 / 3) / 2, rel=1e-6)
+    assert torch.allclose(sol.step, torch.tensor([np.sqrt(3) / 2, 0.5], dtype=torch.float64))
+
+
+def test_a_macpo_update_keeps_the_kl_bound_on_every_minibatch():
+    cfg = LearnerConfig(update="macpo")
+    torch.manual_seed(0)
+    actor = GaussianActor(OBS, ACT, cfg)
+    batch = _batch(episode_cost=400.0)  # far over the limit: the cost must come down
+    batch.logp = actor.log_prob(batch.obs, batch.actions).detach()
+    rng = np.random.default_rng(1)
+    minibatches = [torch.from_numpy(rng.permutation(N)[:32]) for _ in range(4)]
+    old = actor.snapshot(batch.obs)
+    ratio, stats = MACPO(cfg).update(actor, None, batch, None, minibatches, LagrangeMultiplier(0))
+    assert stats["step_accepted"] > 0 and stats["cpo_case"] in (0.0, 1.0)  # infeasible
+    assert ratio.shape == (N,) and np.isfinite(ratio).all()
+    assert float(actor.kl_from(old, batch.obs).mean().detach()) < 4 * cfg.cpo.kl_threshold
+
+
+MACPO_RUN = {**HATRPO_RUN, "preset": "scal-macpo", "kappa": 1}
+
+
+@pytest.mark.cluster
+def test_scal_macpo_on_the_cluster_equals_in_process(tmp_path):
+    runs = {}
+    for transport in ("inproc", "zenoh"):
+        start_run(cfg(transport, steps=1200, **MACPO_RUN), tmp_path / transport).run(progress=False)
+        runs[transport] = deterministic(RunDir(tmp_path / transport).read_metrics())
+    assert runs["inproc"] == runs["zenoh"]
+
+
+def test_scal_macpo_resumed_equals_unbroken(tmp_path):
+    start_run(cfg("inproc", steps=1200, **MACPO_RUN), tmp_path / "whole").run(progress=False)
+    start_run(cfg("inproc", steps=800, **MACPO_RUN), tmp_path / "cut").run(progress=False)
     resume_run(tmp_path / "cut", steps=1200).run(progress=False)
     got = deterministic(RunDir(tmp_path / "cut").read_metrics())
     assert got == deterministic(RunDir(tmp_path / "whole").read_metrics())

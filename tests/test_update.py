@@ -42,7 +42,7 @@ def _run(rule, lagrange: LagrangeMultiplier, factor=None) -> tuple[np.ndarray, d
 
 
 def test_registry_names_every_rule_once():
-    assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES == ("ppo", "ppo-lag", "hatrpo")
+    assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES == ("ppo", "ppo-lag", "hatrpo", "macpo")
     assert isinstance(make_update_rule(LearnerConfig(update="hatrpo")), HATRPO)
     assert isinstance(make_update_rule(LearnerConfig(update="ppo-lag")), PPOLagrangian)
     assert type(make_update_rule(LearnerConfig(update="ppo"))) is PPOClip
