@@ -92,6 +92,20 @@ def test_a_killed_process_is_restarted_and_the_run_ends_as_if_nothing_happened(
         assert a["action_msgs_out"] >= a["action_msgs_out_model"]
 
 
+@pytest.mark.parametrize("preset", ["hatrpo", "scal-macpo"])
+def test_a_trust_region_run_recovers_from_a_killed_node_bit_for_bit(tmp_path, preset):
+    over = {**OVER, "preset": preset}
+    reference = tmp_path / "inproc"
+    start_run(cfg("inproc", **over), reference).run(progress=False)
+    run = start_run(cfg("zenoh", **over), tmp_path / "killed")
+    killed: list[int] = []
+    thread = kill_during_second_rollout(run, "node_1", killed)
+    run.run(progress=False)
+    thread.join(timeout=5)
+    assert killed and run.restarts == 1
+    assert_same_run(tmp_path / "killed", RunDir(reference))
+
+
 def test_a_hung_node_is_replaced_once_its_lease_runs_out(tmp_path, uninterrupted):
     # SIGSTOP: alive but silent; the simulator's step wait outlasts the 10 s lease
     run = start_run(cfg("zenoh", step_timeout_s=60.0, **OVER), tmp_path / "hung")
