@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from node.algo import LagrangeMultiplier, normalize_advantages
+from node.algo import LagrangeMultiplier
 from node.update import Batch, PPOClip
 
 
@@ -90,10 +90,7 @@ class HATRPO(PPOClip):
     ) -> tuple[np.ndarray, dict]:
         """One trust-region step on the whole batch (no optimiser, no minibatches)."""
         tr = self.cfg.trust_region
-        n = len(batch)
-        m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
-        adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
-        adv_c = normalize_advantages(torch.as_tensor(batch.cost_advantage, dtype=torch.float32))
+        m, adv_r, adv_c = self.weights(batch, factor)
         adv = self.advantage(adv_r, adv_c, lagrange)
         params = list(actor.parameters())
         old = actor.snapshot(batch.obs)
@@ -223,10 +220,7 @@ class MACPO(HATRPO):
         lagrange: LagrangeMultiplier,
     ) -> tuple[np.ndarray, dict]:
         cfg, tr, cpo = self.cfg, self.cfg.trust_region, self.cfg.cpo
-        n = len(batch)
-        m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
-        adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
-        adv_c = normalize_advantages(torch.as_tensor(batch.cost_advantage, dtype=torch.float32))
+        m, adv_r, adv_c = self.weights(batch, factor)
         c = (batch.episode_cost - cfg.cost_limit) * (1 - cfg.gamma)
         params = list(actor.parameters())
         stats = []

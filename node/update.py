@@ -77,6 +77,18 @@ class PPOClip:
     def after_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
         pass
 
+    @staticmethod
+    def weights(
+        batch: Batch, factor: np.ndarray | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The factor M per sample (1 for the first agent) and the normalised reward and
+        cost advantages."""
+        n = len(batch)
+        m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
+        adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
+        adv_c = normalize_advantages(torch.as_tensor(batch.cost_advantage, dtype=torch.float32))
+        return m, adv_r, adv_c
+
     # the update itself
     def update(
         self,
@@ -90,10 +102,7 @@ class PPOClip:
         """Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's
         M) and the update's statistics."""
         cfg = self.cfg
-        n = len(batch)
-        m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
-        adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
-        adv_c = normalize_advantages(torch.as_tensor(batch.cost_advantage, dtype=torch.float32))
+        m, adv_r, adv_c = self.weights(batch, factor)
         params = list(actor.parameters())
         stats = []
         for idx in minibatches:
