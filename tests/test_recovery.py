@@ -92,9 +92,9 @@ def test_a_killed_process_is_restarted_and_the_run_ends_as_if_nothing_happened(
         assert a["action_msgs_out"] >= a["action_msgs_out_model"]
 
 
-@pytest.mark.parametrize("preset", ["hatrpo", "scal-macpo"])
-def test_a_trust_region_run_recovers_from_a_killed_node_bit_for_bit(tmp_path, preset):
-    over = {**OVER, "preset": preset}
+def test_a_trust_region_run_recovers_from_a_killed_node_bit_for_bit(tmp_path):
+    # scal-macpo: the CPO step, whose per-minibatch line search HATRPO's one step shares
+    over = {**OVER, "preset": "scal-macpo"}
     reference = tmp_path / "inproc"
     start_run(cfg("inproc", **over), reference).run(progress=False)
     run = start_run(cfg("zenoh", **over), tmp_path / "killed")
