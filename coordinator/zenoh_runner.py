@@ -24,6 +24,7 @@ from coordinator.trainer import BaseRunner, episode_stats, train_stats
 from deploy import netns, security
 
 SIM_REPORT_FIELDS = ("returns", "costs", "traffic")
+TOKEN_GONE_S = 15.0  # a killed child's liveliness token is gone well within this
 NODE_REPORT_FIELDS = ("stats", "zid", "traffic")
 
 
@@ -272,9 +273,8 @@ class ZenohRunner(BaseRunner):
                     epoch=self.position.epoch,
                 )
             except ProcessLost:
-                # who never got ready is silent: treat it as lost and start over
-                self._stalled(COORDINATOR, {"what": "no ready", "suspects": sorted(
-                    map(str, waiting))})  # fmt: skip
+                silent = sorted(map(str, waiting))  # who never got ready: lost, start over
+                self._stalled(COORDINATOR, {"what": "no ready", "suspects": silent})
             waiting.discard(ProcessId.from_reporter(peer))
         self.bus.put(self.keys.ctl("start"), {"run": self.keys.run, "epoch": self.position.epoch})
 
@@ -322,16 +322,18 @@ class ZenohRunner(BaseRunner):
         or they would have answered), so that recovery starts them again, and rewind."""
         suspects = [p for p in self.expected if str(p) in stalled["suspects"]]
         for process in suspects:
-            if self.cluster is not None:
-                self.cluster.kill(process.name)
-            deadline = time.monotonic() + self.cfg.startup_timeout_s
-            while time.monotonic() < deadline:  # its liveliness token goes with it
-                with self._alive_lock:
+            if self.cluster is None:
+                continue  # a process started by hand is restarted by hand
+            self.cluster.kill(process.name)
+            deadline = time.monotonic() + TOKEN_GONE_S
+            while time.monotonic() < deadline:  # its liveliness token goes with it, and
+                with self._alive_lock:  # _on_alive counts it as lost
                     if process not in self.alive:
-                        if process not in self.lost:
-                            self.lost.append(process)
                         break
                 time.sleep(0.05)
+            with self._alive_lock:
+                if process not in self.lost:
+                    self.lost.append(process)
         raise ProcessLost(f"{reporter} stalled: {stalled['what']}")
 
     # -------------------------------------------------------------- the loop
