@@ -168,6 +168,14 @@ class Keyring:
         return json.dumps({"me": self.me, "keys": keys, "receivers": self.receivers}, indent=1)
 
     @classmethod
+    def load(cls, path: str | Path, me: str) -> Keyring:
+        """Process ``me``'s keyring file; an error naming the file when it is another's."""
+        ring = cls.from_file(path)
+        if ring.me != me:
+            raise ValueError(f"the keyring {path} is {ring.me}'s, not {me}'s: give {me}'s")
+        return ring
+
+    @classmethod
     def from_file(cls, path: str | Path) -> Keyring:
         """A keyring file, with an error naming the file and the problem."""
         try:

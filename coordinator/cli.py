@@ -148,19 +148,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _keyring(path: str | None, me: str):
-    """The message keys in ``path`` (None: none given), which must be ``me``'s."""
-    if path is None:
-        return None
-    from bus.integrity import Keyring
-
-    ring = Keyring.from_file(path)
-    if ring.me != me:
-        raise ConfigError(f"the keyring {path} is {ring.me}'s, not {me}'s: give {me}'s")
-    return ring
-
-
 def _cmd_coordinator(args: argparse.Namespace) -> int:
+    from bus.integrity import Keyring
     from coordinator.rundir import RunDir
     from coordinator.zenoh_runner import ZenohRunner
 
@@ -178,7 +167,10 @@ def _cmd_coordinator(args: argparse.Namespace) -> int:
         )
     if args.keyring and cfg.secure != "off":
         raise ConfigError("--secure makes every process's keys; give --secure or --keyring")
-    keyring = _keyring(args.keyring, "coordinator")
+    try:
+        keyring = Keyring.load(args.keyring, "coordinator") if args.keyring else None
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     runner = ZenohRunner(
         cfg, RunDir.create(args.run_dir, cfg), zenoh_config=args.zenoh_config, keyring=keyring
     )

@@ -38,9 +38,7 @@ def run_process(args: argparse.Namespace) -> int:
             args.connect = args.connect or endpoint_of(args.zenoh_config, "client")
         elif not args.connect:
             raise ValueError("give --connect tcp/HOST:PORT (or a --zenoh-config file)")
-        ring = Keyring.from_file(args.keyring) if args.keyring else None
-        if ring is not None and ring.me != who:
-            raise ValueError(f"the keyring {args.keyring} is {ring.me}'s, this process is {who}")
+        ring = Keyring.load(args.keyring, who) if args.keyring else None
         with Bus(
             keys,
             "client",

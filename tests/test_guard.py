@@ -146,3 +146,16 @@ def test_control_keys_take_only_the_coordinator():
     real = encode(wrap(Header(KEYS.tag, "coordinator", 0, 0), "ctl", stop))
     real = seal(real, "coordinator", KEYS.ctl("stop"))
     assert guard.admit("ctl", "stop", KEYS.ctl("stop"), real) == stop
+
+
+def test_a_keyring_file_must_be_the_processs_own(tmp_path):
+    master = bytes(range(32))
+    ring = Keyring.pairwise("node/1", master, ["sim/0", "node/1"], {KEY: ["sim/0"]})
+    path = tmp_path / "node_1.keyring.json"
+    path.write_text(ring.to_json())
+    assert Keyring.load(path, "node/1") == ring
+    with pytest.raises(ValueError, match=r"is node/1's, not node/2's: give node/2's"):
+        Keyring.load(path, "node/2")
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="cannot read the keyring file"):
+        Keyring.load(path, "node/1")
