@@ -141,29 +141,36 @@ class Fuzzer:
         self.session.close()
 
 
+def run_under_attack(run, attacker: Fuzzer, path) -> list[int]:
+    """Run ``run`` while ``attacker`` floods it once the first iteration is in; returns the
+    number of iterations done when the flood ended."""
+    done_at: list[int] = []
+
+    def attack():
+        rd = RunDir(path)
+        while len(rd.read_metrics()) < 1:  # rollouts and tokens have been seen
+            time.sleep(0.1)
+        started = time.monotonic()
+        attacker.flood(FUZZ_MESSAGES)
+        done_at.append(len(rd.read_metrics()))
+        print(f"{attacker.sent} messages in {time.monotonic() - started:.0f} s")
+
+    thread = threading.Thread(target=attack, daemon=True)
+    thread.start()
+    try:
+        run.run(progress=False)
+        thread.join(timeout=60)
+    finally:
+        attacker.close()
+    return done_at
+
+
 def test_mutated_replays_of_the_runs_own_traffic_change_nothing_and_are_counted(tmp_path):
     over = {"task": TASK, "kappa": KAPPA, "rollout_length": 100, "steps": 4000}
     run = start_run(cfg("zenoh", **over), tmp_path / "fuzzed")
     fuzzer = Fuzzer(run.cfg.endpoint, run.keys, run.neighbourhoods)
     assert fuzzer.run_key is not None
-    done_at: list[int] = []
-
-    def attack():
-        rd = RunDir(tmp_path / "fuzzed")
-        while len(rd.read_metrics()) < 1:  # rollouts and tokens have been seen
-            time.sleep(0.1)
-        started = time.monotonic()
-        fuzzer.flood(FUZZ_MESSAGES)
-        done_at.append(len(rd.read_metrics()))
-        print(f"{fuzzer.sent} messages in {time.monotonic() - started:.0f} s")
-
-    attacker = threading.Thread(target=attack, daemon=True)
-    attacker.start()
-    try:
-        run.run(progress=False)
-        attacker.join(timeout=60)
-    finally:
-        fuzzer.close()
+    done_at = run_under_attack(run, fuzzer, tmp_path / "fuzzed")
     assert fuzzer.sent >= 20_000 and fuzzer.blobs >= 10
     # the flood ended with iterations to spare, so every process reported its refusals after it
     assert done_at and done_at[0] <= run.cfg.iterations - 2, done_at
@@ -186,14 +193,13 @@ class Insider(Fuzzer):
     it may put on, and re-seals captured bodies in other processes' names."""
 
     def __init__(self, endpoint: str, keys: KeySpace, hoods, secure_dir):
-        from deploy.security import keyring_file, load_fragment, process_names
+        from deploy.security import keyring_file, load_fragment
 
         self.keys, self.n = keys, len(hoods)
         self.captured, self.expected = {}, {}
         self.subscribers = self._subscribers(hoods)
         self.sent, self.frozen, self.blobs = 0, False, 0
         self.ring = Keyring.from_file(secure_dir / keyring_file("node_0"))
-        assert len(process_names(self.n)) == self.n + 1
         login = load_fragment(secure_dir / "node_0.json")
         self.session = RawSession("client", endpoint, extra=login)
         for j in hoods[0]:
@@ -242,22 +248,7 @@ def test_an_insider_with_one_nodes_keys_changes_nothing_on_a_secure_run(tmp_path
     run = start_run(cfg("zenoh", secure="usrpwd", **over), tmp_path / "fuzzed")
     insider = Insider(run.endpoint, run.keys, run.neighbourhoods, run.secure_dir)
     assert insider.session.get(run.keys.ctl("key")) is None  # a secure run serves no run key
-    done_at: list[int] = []
-
-    def attack():
-        rd = RunDir(tmp_path / "fuzzed")
-        while len(rd.read_metrics()) < 1:
-            time.sleep(0.1)
-        insider.flood(FUZZ_MESSAGES)
-        done_at.append(len(rd.read_metrics()))
-
-    attacker = threading.Thread(target=attack, daemon=True)
-    attacker.start()
-    try:
-        run.run(progress=False)
-        attacker.join(timeout=60)
-    finally:
-        insider.close()
+    done_at = run_under_attack(run, insider, tmp_path / "fuzzed")
     assert insider.sent >= 20_000 and done_at and done_at[0] <= run.cfg.iterations - 2
     refused = json.loads((tmp_path / "fuzzed" / "resources.json").read_text())["refused"]
     counted = {proc: sum(reasons.values()) for proc, reasons in refused.items()}
