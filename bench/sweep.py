@@ -81,6 +81,23 @@ VARIANTS: dict[str, dict] = {
         "learner.minibatches": 4,
         "rollout_length": 1000,
     },
+    # after the 6x1 runs to 2e6: J_c over one episode of 250-step rollouts, not one rollout
+    "lr5e-4-mb4-std0.3-window": {
+        "learner.actor_lr": 5e-4,
+        "learner.minibatches": 4,
+        "learner.std_y_coef": 0.3,
+        "learner.lagrange.episode_cost": "window",
+    },
+    "lr5e-4-mb4-std0.3-pid-window": {
+        "learner.actor_lr": 5e-4,
+        "learner.minibatches": 4,
+        "learner.std_y_coef": 0.3,
+        "learner.lagrange.episode_cost": "window",
+        "learner.lagrange.rule": "pid",
+        "learner.lagrange.kp": 1.0,
+        "learner.lagrange.ki": 0.05,
+        "learner.lagrange.kd": 0.0,
+    },
 }
 FINAL_FRACTION = 4  # the last quarter of the iterations
 

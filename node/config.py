@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 LAGRANGE_RULES = ("mappo-l", "adam", "pid")
-EPISODE_COSTS = ("episodes", "rate")
+EPISODE_COSTS = ("episodes", "rate", "window")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
 UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo")
 # the learner's nested tables, [learner.NAME] in a config file
@@ -35,7 +35,9 @@ class LagrangeConfig:
     kd: float = 0.01
     max: float = 100.0  # adam and pid: λ is kept in [0, max]
     # J_c: "episodes", the mean cost of the episodes that ended in the rollout (MAPPO-L);
-    # "rate", the mean per-step cost times the episode length, so ending early does not help
+    # "rate", the mean per-step cost times the episode length, so ending early does not help;
+    # "window", that rate over the last episode length of steps (several short rollouts), so
+    # that J_c does not swing with the phase of the episode a rollout happens to cover
     episode_cost: str = "episodes"
 
     def validate(self) -> None:

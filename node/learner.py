@@ -127,6 +127,8 @@ class Learner:
         self.critic_rng = np.random.default_rng([seed, 1])
         self.episode_cost_acc = np.zeros(num_envs)
         self.recent_episode_costs: list[float] = []
+        # (cost sum, steps) of the earlier rollouts that J_c's "window" still covers
+        self.cost_window: list[tuple[float, int]] = []
         self.buffer = RolloutBuffer(rollout_steps, num_envs, obs_dim, act_dim)
         self._batch: Batch | None = None
         self._critic_job = None
@@ -156,11 +158,25 @@ class Learner:
     def episode_cost(self) -> float:
         """J_c (``learner.lagrange.episode_cost``): "episodes", the mean cost of the episodes
         that ended this rollout, or without any the per-step rate scaled to an episode;
-        "rate", always the per-step rate of the rollout times the episode length."""
-        if self.recent_episode_costs and self.cfg.lagrange.episode_cost == "episodes":
+        "rate", always the per-step rate of the rollout times the episode length; "window",
+        the per-step rate over this rollout and the earlier ones within one episode length
+        of steps per copy, times the episode length."""
+        mode = self.cfg.lagrange.episode_cost
+        if self.recent_episode_costs and mode == "episodes":
             return float(np.mean(self.recent_episode_costs))
-        d = self.buffer.data
-        return float(d.costs[: self.buffer.t].mean() * self.episode_length)
+        costs = self.buffer.data.costs[: self.buffer.t]
+        if mode != "window":
+            return float(costs.mean() * self.episode_length)
+        total = sum(c for c, _ in self.cost_window) + float(costs.sum())
+        steps = sum(n for _, n in self.cost_window) + costs.size
+        return total / max(steps, 1) * self.episode_length
+
+    def _slide_cost_window(self) -> None:
+        """Keep this rollout's cost in J_c's window, dropping what falls out of it."""
+        costs = self.buffer.data.costs[: self.buffer.t]
+        rollouts = max(1, -(-self.episode_length // max(self.buffer.t, 1)))  # ceil
+        kept = [*self.cost_window, (float(costs.sum()), int(costs.size))]
+        self.cost_window = kept[-(rollouts - 1) :] if rollouts > 1 else []
 
     # ------------------------------------------------------------------ training
 
@@ -310,6 +326,7 @@ class Learner:
 
     def finish_iteration(self) -> None:
         """Ready for the next rollout (a queued critic update may still be running)."""
+        self._slide_cost_window()
         self.buffer.clear()
         self.recent_episode_costs = []
         self._batch = None
@@ -325,6 +342,7 @@ class Learner:
             "generator": self.generator.get_state(),
             "np_rng": self.np_rng.bit_generator.state,
             "episode_cost_acc": self.episode_cost_acc.copy(),
+            "cost_window": list(self.cost_window),
         }
 
     def critic_state(self) -> dict:
@@ -367,6 +385,7 @@ class Learner:
         self.np_rng.bit_generator.state = state["np_rng"]
         self.critic_rng.bit_generator.state = state["critic_rng"]
         self.episode_cost_acc = state["episode_cost_acc"].copy()
+        self.cost_window = [tuple(w) for w in state.get("cost_window", [])]
 
     def parameters_vector(self) -> np.ndarray:
         nets = (self.actor, self.critic, self.cost_critic)

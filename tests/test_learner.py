@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from node.config import LearnerConfig
+from node.config import LagrangeConfig, LearnerConfig
 from node.learner import Learner
 
 T, B, OBS, ACT = 20, 3, 6, 2
@@ -31,6 +31,31 @@ def test_episode_cost_is_the_mean_of_the_episodes_that_ended():
     costs = learner.buffer.data.costs
     per_episode = np.concatenate([costs[:10].sum(0), costs[10:].sum(0)])
     assert learner.episode_cost() == pytest.approx(per_episode.mean())
+
+
+def test_window_episode_cost_covers_one_episode_of_short_rollouts():
+    """With 5-step rollouts of 20-step episodes, J_c's window is this rollout and the three
+    before it, so a cost that falls in one phase of the episode does not make J_c swing;
+    the window survives a checkpoint."""
+    cfg = LearnerConfig(minibatches=1, lagrange=LagrangeConfig(episode_cost="window"))
+    learner = Learner(0, OBS, ACT, cfg, 0, 5, B, episode_length=20)
+    obs, zeros = np.zeros((B, OBS), np.float32), np.zeros(B, np.float32)
+    seen = []
+    for rollout in range(6):
+        for _ in range(5):
+            action, logp = learner.act(obs)
+            cost = np.full(B, float(rollout % 4 == 3), np.float32)  # the 4th quarter only
+            learner.record(obs, action, logp, zeros, cost, zeros, zeros, obs)
+        learner.prepare(obs)
+        seen.append(learner.episode_cost())
+        if rollout == 4:
+            restored = Learner(0, OBS, ACT, cfg, 1, 5, B, episode_length=20)
+            restored.load_state_dict(learner.state_dict())
+            assert restored.cost_window == learner.cost_window
+        learner.finish_iteration()
+    # 5 costly steps per copy in every 20 once the window is full: J_c = 5 every rollout
+    assert seen == pytest.approx([0.0, 0.0, 0.0, 5.0, 5.0, 5.0])
+    assert len(learner.cost_window) == 3
 
 
 def test_critic_update_gives_the_same_numbers_whenever_it_runs():
