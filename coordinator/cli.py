@@ -26,11 +26,11 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
         print(json.dumps(infos, indent=2))
         return 0
     table = Table(
-        title=f"safehop tasks, version {TASK_VERSION} (ManyAgent Ant takes any NxM)",
+        title=f"safehop tasks, version {TASK_VERSION} (ManyAgent Ant and wireless take any NxM)",
         caption="paper limit: the original baselines' cost limit on the episode cost (the sum "
         "of the per-step costs over an episode), the unit of learner.cost_limit",
     )
-    columns = ("task", "agents", "state dims", "action dims", "dt", "diam", "cost", "paper limit")
+    columns = ("task", "agents", "state dims", "actions", "dt", "diam", "cost", "paper limit")
     for col in columns:
         table.add_column(col, overflow="fold")
     for info in infos:
@@ -38,8 +38,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
             info["name"],
             str(info["agents"]),
             _compact(info["state_dims"]),
-            _compact(info["action_dims"]),
-            str(info["dt"]),
+            _compact(info["actions"]),
+            "slot" if info["dt"] is None else str(info["dt"]),
             str(info["diameter"]),
             info["cost"],
             "-" if info["paper_cost_limit"] is None else f"{info['paper_cost_limit']:g}",
@@ -48,7 +48,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
-def _compact(values: list[int]) -> str:
+def _compact(values: list) -> str:
     return f"{values[0]} each" if len(set(values)) == 1 else " ".join(map(str, values))
 
 

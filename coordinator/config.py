@@ -12,7 +12,7 @@ from node.config import LEARNER_TABLES, LEGACY_LAGRANGE_KEYS, LearnerConfig
 from simulator.catalog import Topology, make_topology
 from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS, make_graph
-from simulator.tasks import TASK_VERSION, make_task
+from simulator.tasks import TASK_VERSION, TaskError, make_task
 
 TRANSPORTS = ("zenoh", "inproc")
 ORDERS = ("random", "fixed")
@@ -308,12 +308,15 @@ def config_from_toml(
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r}; choose one of {', '.join(PROFILES)}")
     run_fields = {f.name for f in fields(RunConfig)}
-    for key, value in PROFILES[profile].items():
-        if key in LEARNER_TABLES:
-            for name, setting in value.items():
-                tables[key].setdefault(name, setting)
-        else:
-            (merged if key in run_fields else learner).setdefault(key, value)
+    # beneath the file and --set: what the task asks for (its discount, cost limit), then
+    # the profile
+    for source in (_task_settings(merged.get("task", cfg.task)), PROFILES[profile]):
+        for key, value in source.items():
+            if key in LEARNER_TABLES:
+                for name, setting in value.items():
+                    tables[key].setdefault(name, setting)
+            else:
+                (merged if key in run_fields else learner).setdefault(key, value)
     cfg = _apply(cfg, merged, "")
     learner_cfg = _apply(cfg.learner, learner, "learner.")
     for name, values in tables.items():
@@ -321,6 +324,14 @@ def config_from_toml(
     cfg = replace(cfg, learner=learner_cfg)
     _check_types(cfg)
     return _with_preset_update(cfg, "update" in learner).validate()
+
+
+def _task_settings(name: str) -> dict:
+    """The settings a task declares for its runs (the wireless tasks: γ, cost mode, limit)."""
+    try:
+        return getattr(make_task(name), "settings", {})
+    except TaskError:
+        return {}  # validate() names the unknown task and lists the known ones
 
 
 def _with_preset_update(cfg: RunConfig, given: bool) -> RunConfig:

@@ -15,7 +15,7 @@ from coordinator.config import ConfigError, RunConfig
 from coordinator.rundir import CHECKPOINT_FILE, CONFIG_FILE, load_run_config
 from node.actors import Actor, make_actor
 from simulator.catalog import Topology
-from simulator.env import VecEnv
+from simulator.env import MujocoVecEnv, make_env
 from simulator.tasks import TASK_VERSION
 
 GL_HELP = (
@@ -83,7 +83,9 @@ def evaluate(
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
     pol = load_policies(run_dir)
     cfg = pol.cfg
-    env = VecEnv(cfg.task, min(num_envs, episodes), cfg.cost_mode, cfg.episode_length)
+    env = make_env(cfg.task, min(num_envs, episodes), cfg.cost_mode, cfg.episode_length)
+    if video and not isinstance(env, MujocoVecEnv):
+        raise ConfigError(f"{cfg.task} has no MuJoCo scene to film; drop --video")
     states = env.reset(seed)
     generator = torch.Generator().manual_seed(seed)
     recorder = _Recorder(env, video, size) if video else None
@@ -143,7 +145,7 @@ def _summary(values: np.ndarray, rng: np.random.Generator) -> dict:
 class _Recorder:
     """Renders copy 0 with a camera that follows its first torso, into an MP4."""
 
-    def __init__(self, env: VecEnv, path: str | Path, size: tuple[int, int]):
+    def __init__(self, env: MujocoVecEnv, path: str | Path, size: tuple[int, int]):
         import imageio
         import mujoco
 

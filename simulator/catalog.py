@@ -8,16 +8,16 @@ from functools import cache
 
 import numpy as np
 
-from simulator.env import MujocoVecEnv
+from simulator.env import make_env
 from simulator.graph import AgentGraph, make_graph
-from simulator.interface import ActionSpace
+from simulator.interface import ActionSpace, Discrete, MultiAgentVecEnv
 from simulator.tasks import TaskSpec, make_task, task_names
 
 
 @cache
-def _probe(name: str) -> MujocoVecEnv:
+def _probe(name: str) -> MultiAgentVecEnv:
     """One copy of a task, for its dims and spaces (never stepped)."""
-    return MujocoVecEnv(make_task(name), num_envs=1)
+    return make_env(make_task(name), num_envs=1)
 
 
 @cache
@@ -31,8 +31,9 @@ def task_info(name: str) -> dict:
         "agents": task.n_agents,
         "state_dims": env.state_dims,
         "action_dims": env.action_dims,
+        "actions": [_describe(space) for space in env.action_spaces],
         "global_state_dim": sum(env.state_dims),
-        "dt": round(env.dt, 6),
+        "dt": None if env.dt is None else round(env.dt, 6),  # None: not a physical step
         "episode_length": task.episode_length,
         "cost": task.cost.describe()
         + (" or episode terminates" if task.termination.cost_on_termination else ""),
@@ -88,20 +89,26 @@ def all_task_info() -> list[dict]:
     return [task_info(n) for n in task_names()]
 
 
-def _dims(values: list[int]) -> str:
+def _dims(values: list) -> str:
     return str(values[0]) if len(set(values)) == 1 else "/".join(map(str, values))
+
+
+def _describe(space: ActionSpace) -> str:
+    """An agent's action: its dimension, or for a discrete one the choice it makes."""
+    return f"1 of {space.n}" if isinstance(space, Discrete) else str(space.dim)
 
 
 def tasks_markdown() -> str:
     """The README's tasks table, generated from the registry."""
     rows = [
-        "| task | agents | state dim per agent | action dim per agent | dt | diameter | cost |",
+        "| task | agents | state dim per agent | action per agent | dt | diameter | cost |",
         "|---|---|---|---|---|---|---|",
     ]
     for info in all_task_info():
         rows.append(
             f"| `{info['name']}` | {info['agents']} | {_dims(info['state_dims'])} | "
-            f"{_dims(info['action_dims'])} | {info['dt']} | {info['diameter']} | {info['cost']} |"
+            f"{_dims(info['actions'])} | {info['dt'] or '—'} | {info['diameter']} "
+            f"| {info['cost']} |"
         )
     return "\n".join(rows)
 

@@ -15,15 +15,20 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from simulator.interface import Box, StepResult
+from simulator.interface import COST_MODES, ActionError, Box, MultiAgentVecEnv, StepResult
 from simulator.readout import BODY_FEATURES, Reader, Snapshot
-from simulator.tasks import TaskSpec, make_task
+from simulator.tasks import AnyTask, TaskSpec, make_task
+from simulator.wireless import WirelessSpec, WirelessVecEnv
 
-COST_MODES = ("team", "local")
-
-
-class ActionError(ValueError):
-    """An action that the simulator refuses (wrong shape, not finite, unknown agent)."""
+__all__ = [
+    "COST_MODES",
+    "ActionError",
+    "MujocoVecEnv",
+    "VecEnv",
+    "group_slices",
+    "make_env",
+    "make_groups",
+]
 
 
 @dataclass(frozen=True)
@@ -366,18 +371,31 @@ def group_slices(num_envs: int, groups: int) -> list[slice]:
     return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
+def make_env(
+    task: AnyTask | str,
+    num_envs: int = 16,
+    cost_mode: str = "team",
+    episode_length: int | None = None,
+    first_copy: int = 0,
+) -> MultiAgentVecEnv:
+    """The environment of a task, MuJoCo or not (simulator.interface)."""
+    task = make_task(task) if isinstance(task, str) else task
+    kind = WirelessVecEnv if isinstance(task, WirelessSpec) else MujocoVecEnv
+    return kind(task, num_envs, cost_mode, episode_length, first_copy)
+
+
 def make_groups(
-    task: TaskSpec | str,
+    task: AnyTask | str,
     num_envs: int,
     groups: int,
     cost_mode: str = "team",
     episode_length: int | None = None,
-) -> list[MujocoVecEnv]:
+) -> list[MultiAgentVecEnv]:
     """B copies as ``groups`` VecEnvs, stepped one after another so that one group's physics
     runs while the learners act on another (two groups in flight). Copy b has the same seed
     and physics whatever the grouping."""
     return [
-        MujocoVecEnv(task, s.stop - s.start, cost_mode, episode_length, first_copy=s.start)
+        make_env(task, s.stop - s.start, cost_mode, episode_length, first_copy=s.start)
         for s in group_slices(num_envs, groups)
     ]
 

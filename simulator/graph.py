@@ -15,7 +15,8 @@ from functools import cached_property
 import mujoco
 import numpy as np
 
-from simulator.tasks import TaskSpec
+from simulator.tasks import AnyTask, TaskSpec
+from simulator.wireless import WirelessSpec
 
 GRAPH_KINDS = ("body", "chain", "full")
 
@@ -138,9 +139,12 @@ def _owned_reach(start: int, links: list[set[int]], owners: list[set[int]]) -> s
     return found
 
 
-def make_graph(task: TaskSpec, kind: str = "body") -> AgentGraph:
-    """The agent graph of ``task``: from the body tree, or a ``chain`` or ``full`` graph."""
+def make_graph(task: AnyTask, kind: str = "body") -> AgentGraph:
+    """The agent graph of ``task``: its own (``body``: from the MuJoCo body tree, or who
+    shares an access point on a wireless grid), or a ``chain`` or ``full`` graph."""
     if kind == "body":
+        if isinstance(task, WirelessSpec):
+            return AgentGraph(task.adjacency())
         return body_graph(task)
     if kind == "chain":
         return chain_graph(task.n_agents)

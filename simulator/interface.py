@@ -46,6 +46,13 @@ class Discrete:
 
 
 ActionSpace = Box | Discrete
+# how an agent's cost is formed: "team", one cost for all (the benchmark's); "local", its own
+COST_MODES = ("team", "local")
+
+
+class ActionError(ValueError):
+    """An action that the simulator refuses (wrong shape, not finite, out of range, unknown
+    agent)."""
 
 
 @dataclass

@@ -10,16 +10,16 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from simulator.env import VecEnv
+from simulator.env import make_env
 from simulator.interface import Box, Discrete
-from simulator.tasks import TaskSpec
+from simulator.tasks import AnyTask
 
 
 class SafeParallelEnv(ParallelEnv):
     metadata = {"name": "safehop", "render_modes": []}
 
-    def __init__(self, task: TaskSpec | str, cost_mode: str = "team"):
-        self.vec = VecEnv(task, num_envs=1, cost_mode=cost_mode)
+    def __init__(self, task: AnyTask | str, cost_mode: str = "team"):
+        self.vec = make_env(task, num_envs=1, cost_mode=cost_mode)
         self.possible_agents = [f"agent_{i}" for i in range(self.vec.n_agents)]
         self.agents: list[str] = []
         self.observation_spaces = {
@@ -34,7 +34,7 @@ class SafeParallelEnv(ParallelEnv):
     def observation_space(self, agent: str) -> spaces.Box:
         return self.observation_spaces[agent]
 
-    def action_space(self, agent: str) -> spaces.Box:
+    def action_space(self, agent: str) -> spaces.Space:
         return self.action_spaces[agent]
 
     def reset(self, seed: int | None = None, options: dict | None = None):

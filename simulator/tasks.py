@@ -14,6 +14,7 @@ from functools import cache
 from simulator import humanoid, models
 from simulator.readout import BODY_FEATURES
 from simulator.safety import BombCost, CostModel, Termination, VelocityCost, WallCost
+from simulator.wireless import WirelessSpec, wireless_task
 
 EPISODE_LENGTH = 1000
 # What the tasks' physics, rewards and costs are; a run records the version it was made with.
@@ -102,9 +103,13 @@ class TaskError(ValueError):
 class Family:
     name: str
     configs: tuple[str, ...]  # the registered configs; ``any_config`` accepts every NxM
-    build: Callable[[int, int], TaskSpec]
+    build: Callable[[int, int], AnyTask]
     any_config: bool = False
     summary: str = ""
+    max_units: int = 64  # with any_config: the largest N·M
+
+
+AnyTask = TaskSpec | WirelessSpec  # a MuJoCo task, or one of the wireless family
 
 
 def _consecutive(units: list, n: int, m: int, family: str) -> list[list]:
@@ -309,6 +314,22 @@ FAMILIES: dict[str, Family] = {
             summary="two cheetahs joined by a tendon, bomb behind",
         ),
         Family("humanoid", ("17x1",), _humanoid, summary="humanoid with a speed limit"),
+        Family(
+            "wireless",
+            ("5x5", "10x10", "20x20"),
+            lambda r, c: wireless_task("wireless", r, c),
+            any_config=True,
+            summary="users on a grid sending packets to shared access points (no MuJoCo)",
+            max_units=1024,
+        ),
+        Family(
+            "wireless_randq",
+            ("5x5", "10x10"),
+            lambda r, c: wireless_task("wireless_randq", r, c),
+            any_config=True,
+            summary="wireless with a random success probability per access point",
+            max_units=1024,
+        ),
     )
 }
 
@@ -340,7 +361,7 @@ def parse_config(config: str) -> tuple[int, int]:
 
 
 @cache
-def make_task(name: str) -> TaskSpec:
+def make_task(name: str) -> AnyTask:
     """The TaskSpec of a task name, e.g. ``manyagent_ant_6x1`` or ``ant_2x4_velocity``."""
     match = _NAME.match(name)
     family = None
@@ -349,7 +370,7 @@ def make_task(name: str) -> TaskSpec:
     if family is None:
         raise TaskError(
             f"unknown task {name!r}; known tasks: {', '.join(task_names())} "
-            "(manyagent_ant takes any NxM)"
+            "(manyagent_ant and wireless take any NxM)"
         )
     n, m = parse_config(match["config"])
     if not family.any_config and match["config"] not in family.configs:
@@ -357,6 +378,9 @@ def make_task(name: str) -> TaskSpec:
             f"{family.name} has configs {', '.join(family.configs)}, "
             f"not {match['config']}; known tasks: {', '.join(task_names())}"
         )
-    if family.any_config and n * m > 64:
-        raise TaskError(f"{name}: at most 64 segments are supported, got {n * m}")
-    return family.build(n, m)
+    if family.any_config and n * m > family.max_units:
+        raise TaskError(f"{name}: at most {family.max_units} units are supported, got {n * m}")
+    try:
+        return family.build(n, m)
+    except ValueError as err:
+        raise TaskError(str(err)) from None

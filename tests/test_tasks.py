@@ -1,10 +1,12 @@
-"""Every registered task builds, runs, has the documented shapes and truncates at 1000."""
+"""Every registered task builds, runs, has the documented shapes and truncates at its
+episode length (1000 steps; the wireless tasks 12)."""
 
 import numpy as np
 import pytest
 
 from simulator.catalog import task_info
-from simulator.env import VecEnv
+from simulator.env import make_env
+from simulator.interface import Discrete
 from simulator.tasks import TaskError, make_task, task_names
 
 B = 2
@@ -12,15 +14,18 @@ B = 2
 
 @pytest.mark.parametrize("name", task_names())
 def test_task_runs_1000_steps_with_documented_shapes(name):
-    env = VecEnv(name, num_envs=B)
+    # the cost mode the task asks for: a wireless user's own attempts are 0 or 1 per step
+    cost_mode = getattr(make_task(name), "settings", {}).get("cost_mode", "team")
+    env = make_env(name, num_envs=B, cost_mode=cost_mode)
     info = task_info(name)
+    length = env.episode_length
     states = env.reset(seed=1)
     assert [s.shape for s in states] == [(B, d) for d in info["state_dims"]]
     rng = np.random.default_rng(0)
     since_reset = np.zeros(B, dtype=int)
     truncations = 0
     for _ in range(1000):
-        acts = [rng.uniform(-1, 1, (B, d)) for d in env.action_dims]
+        acts = [_random_action(space, rng) for space in env.action_spaces]
         r = env.step(acts)
         since_reset += 1
         assert all(
@@ -31,14 +36,20 @@ def test_task_runs_1000_steps_with_documented_shapes(name):
         assert r.reward.shape == (B,) and r.costs.shape == (env.n_agents, B)
         assert r.terminated.shape == r.truncated.shape == (B,)
         assert set(np.unique(r.costs)) <= {0.0, 1.0}
-        # an episode is truncated exactly when it reaches 1000 steps without terminating
-        reached = since_reset == 1000
+        # an episode is truncated exactly when it reaches its length without terminating
+        reached = since_reset == length
         np.testing.assert_array_equal(r.truncated, reached & ~r.terminated)
         np.testing.assert_array_equal(r.episode_length[r.done], since_reset[r.done])
         truncations += int(r.truncated.sum())
         since_reset[r.done] = 0
     if make_task(name).termination.body is None:  # tasks that never terminate
-        assert truncations == B
+        assert truncations == B * (1000 // length)
+
+
+def _random_action(space, rng: np.random.Generator) -> np.ndarray:
+    if isinstance(space, Discrete):
+        return rng.integers(0, space.n, (B, 1))
+    return rng.uniform(-1, 1, (B, space.dim))
 
 
 def test_unknown_task_lists_known_ones():
@@ -67,5 +78,5 @@ def test_unregistered_config_of_a_fixed_family_is_refused():
 
 @pytest.mark.parametrize("name", task_names() + ["manyagent_ant_5x2"])
 def test_a_task_spec_knows_its_dims_without_building_the_env(name):
-    task, env = make_task(name), VecEnv(name, num_envs=1)
+    task, env = make_task(name), make_env(name, num_envs=1)
     assert (task.state_dims, task.action_dims) == (env.state_dims, env.action_dims)
