@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from coordinator.config import PRESETS
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from simulator.env import ActionError, make_env, make_groups
@@ -177,3 +178,13 @@ def test_a_categorical_policy_learns_on_the_cluster_as_in_process(tmp_path):
     z, i = RunDir(tmp_path / "zenoh").read_metrics(), RunDir(tmp_path / "inproc").read_metrics()
     assert len(z) == 2 and deterministic(z) == deterministic(i)
     assert float(i[-1]["episodes"]) > 0 and np.isfinite(float(i[-1]["episode_reward"]))
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_every_preset_trains_a_categorical_policy_on_the_wireless_task(tmp_path, preset):
+    over = {"task": "wireless_2x3", "preset": preset, "rollout_length": 60, "episode_length": None}
+    run = start_run(cfg("inproc", **over, steps=240), tmp_path / preset)
+    run.run(progress=False)
+    rows = RunDir(tmp_path / preset).read_metrics()
+    assert len(rows) == 1 and int(rows[0]["episodes"]) == 20  # 4 copies x 5 episodes of 12
+    assert float(rows[0]["kl.0"]) != 0.0  # the policy moved
