@@ -257,6 +257,40 @@ def _parallel_problem(receiver, order: list, pos: int, factor, header: Header) -
 
 # what a message may add to its body: the header ([run, sender ≤ 64 chars, epoch, n]) and
 # msgpack's framing, with room to spare
+SIM_REPORT_FIELDS = ("returns", "costs", "traffic")
+NODE_REPORT_FIELDS = ("stats", "zid", "traffic")
+
+
+def _numbers(values) -> bool:
+    return isinstance(values, list) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in values
+    )
+
+
+def report_check(fields: tuple[str, ...]):
+    """The guard's check of a report to the coordinator: ready, a stall, or an iteration
+    report with ``fields`` (returns and costs as lists of numbers)."""
+
+    def check(msg: dict, _header) -> str | None:
+        if msg.get("ready"):
+            return None
+        if "stalled" in msg:
+            stalled = msg["stalled"]
+            suspects = stalled.get("suspects")
+            if not isinstance(stalled.get("what"), str) or not isinstance(suspects, list):
+                return "a stall report needs what (a string) and suspects (a list)"
+            return None
+        missing = [f for f in fields if f not in msg]
+        if missing:
+            return f"an iteration report needs {missing}"
+        lists = [msg["returns"], *msg["costs"]] if "returns" in fields else []
+        if not all(_numbers(x) for x in lists):
+            return "returns and costs must be lists of numbers"
+        return None
+
+    return check
+
+
 HEADER_ROOM = 128
 REPORT_LIMIT = 1 << 20  # reports carry traffic rows and statistics, not task-shaped arrays
 

@@ -5,10 +5,42 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+from bus.keys import SIMULATOR
+from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
 from coordinator.trainer import BaseRunner, InprocRunner
-from coordinator.zenoh_runner import LocalClusterRunner
+from coordinator.zenoh_runner import ZenohRunner
+
+
+class LocalClusterRunner(ZenohRunner):
+    """`safehop train`: the coordinator plus its own simulator and node child processes."""
+
+    def run(self, progress: bool = True) -> list[dict]:
+        try:
+            self.launch_local()
+        except BaseException:
+            self.shutdown()
+            raise
+        return super().run(progress)
+
+    def launch_local(self) -> None:
+        """Start the simulator and every node as child processes (the local cluster)."""
+        self.cluster = LocalCluster(self.run_dir.path / "logs")
+        common = ["--connect", self.endpoint, "--run", self.keys.run]
+        sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
+        sim_dir.mkdir(exist_ok=True)
+        nodes.mkdir(exist_ok=True)
+        for process in self.expected:
+            name = process.name
+            if process.role == SIMULATOR:
+                args, nice = ["sim", *common, "--save-dir", str(sim_dir)], 0
+            else:
+                args = ["node", "--agent", str(process.index), *common, "--save-dir", str(nodes)]
+                nice = self.cfg.node_niceness
+            args += self.credentials_args(name)
+            self.cluster.spawn(name, args, nice=nice, wrap=self._wrap(name))
+
 
 RUNNERS: dict[str, type[BaseRunner]] = {"inproc": InprocRunner, "zenoh": LocalClusterRunner}
 

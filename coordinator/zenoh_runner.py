@@ -4,7 +4,6 @@ gathers metrics and traffic. Same base loop as the in-process runner."""
 
 from __future__ import annotations
 
-import json
 import sys
 import threading
 import time
@@ -12,7 +11,7 @@ import time
 from bus.control import START, Position
 from bus.integrity import Keyring, new_secret
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, ProcessId, run_id_from
-from bus.schema import token_check
+from bus.schema import NODE_REPORT_FIELDS, SIM_REPORT_FIELDS, report_check, token_check
 from bus.session import Bus, endpoint_of
 from bus.traffic import cpu_seconds, peak_rss_mb
 from coordinator.cluster import LocalCluster
@@ -23,40 +22,11 @@ from coordinator.rundir import RESOURCES_FILE, SUBSCRIPTIONS_FILE, RunDir
 from coordinator.trainer import BaseRunner, episode_stats, train_stats
 from deploy import netns, security
 
-SIM_REPORT_FIELDS = ("returns", "costs", "traffic")
 TOKEN_GONE_S = 15.0  # a killed child's liveliness token is gone well within this
-NODE_REPORT_FIELDS = ("stats", "zid", "traffic")
 
 
 class ProcessLost(RuntimeError):
     pass
-
-
-def _numbers(values) -> bool:
-    return isinstance(values, list) and all(
-        isinstance(x, (int, float)) and not isinstance(x, bool) for x in values
-    )
-
-
-def _report_check(fields: tuple[str, ...]):
-    def check(msg: dict, _header) -> str | None:
-        if msg.get("ready"):
-            return None
-        if "stalled" in msg:
-            stalled = msg["stalled"]
-            suspects = stalled.get("suspects")
-            if not isinstance(stalled.get("what"), str) or not isinstance(suspects, list):
-                return "a stall report needs what (a string) and suspects (a list)"
-            return None
-        missing = [f for f in fields if f not in msg]
-        if missing:
-            return f"an iteration report needs {missing}"
-        lists = [msg["returns"], *msg["costs"]] if "returns" in fields else []
-        if not all(_numbers(x) for x in lists):
-            return "returns and costs must be lists of numbers"
-        return None
-
-    return check
 
 
 class ZenohRunner(BaseRunner):
@@ -102,9 +72,9 @@ class ZenohRunner(BaseRunner):
         self._alive_lock = threading.Lock()
         self.bus.watch_alive(self._on_alive)
         n = self.task.n_agents
-        self.bus.guard.expect(self.keys.report(SIMULATOR), _report_check(SIM_REPORT_FIELDS))
+        self.bus.guard.expect(self.keys.report(SIMULATOR), report_check(SIM_REPORT_FIELDS))
         for i in range(n):
-            self.bus.guard.expect(self.keys.report(i), _report_check(NODE_REPORT_FIELDS))
+            self.bus.guard.expect(self.keys.report(i), report_check(NODE_REPORT_FIELDS))
         self.bus.guard.expect(
             self.keys.token(COORDINATOR), token_check(COORDINATOR, n, cfg.steps_per_iteration)
         )
@@ -126,35 +96,17 @@ class ZenohRunner(BaseRunner):
 
     def _secure_router(self) -> dict:
         """Credentials for every process and the router's access control, from the graph
-        and κ of this run (deploy/security.py); the router's fragment is kept in
-        secure/router.json for reference."""
-        names = security.process_names(self.task.n_agents)
-        if self.cfg.secure == "usrpwd":
-            subjects = security.write_usrpwd(self.secure_dir, names, self.keys.run)
-            router = security.usrpwd_router(self.secure_dir)
-        else:
-            host = self.endpoint.partition("/")[2].rsplit(":", 1)[0]
-            hosts = sorted({host, "localhost", "127.0.0.1"})
-            subjects = security.write_certificates(self.secure_dir, names, hosts)
-            router = security.mtls_router(self.secure_dir)
-            self.endpoint = security.tls_endpoint(self.endpoint)
-        acl = security.access_control(self.keys, self.neighbourhoods, subjects)
-        fragment = {**router, "access_control": acl}
-        (self.secure_dir / "router.json").write_text(json.dumps(fragment, indent=2))
+        and κ of this run; over TLS (mtls) the endpoint changes scheme."""
+        fragment, self.endpoint = security.secure_router(
+            self.secure_dir, self.cfg.secure, self.keys, self.neighbourhoods, self.endpoint
+        )
         return fragment
 
     def _wrap(self, child: str) -> list[str]:
         return netns.exec_prefix(self.cfg.netns, child) if self.cfg.netns else []
 
     def credentials_args(self, name: str) -> list[str]:
-        if self.cfg.secure == "off":
-            return []
-        return [
-            "--credentials",
-            str(self.secure_dir / f"{name}.json"),
-            "--keyring",
-            str(self.secure_dir / security.keyring_file(name)),
-        ]
+        return security.credentials_args(self.secure_dir, name) if self.cfg.secure != "off" else []
 
     @property
     def expected(self) -> list[ProcessId]:
@@ -436,32 +388,3 @@ class ZenohRunner(BaseRunner):
         if not self._closed:
             self._closed = True
             self.bus.close()
-
-
-class LocalClusterRunner(ZenohRunner):
-    """`safehop train`: the coordinator plus its own simulator and node child processes."""
-
-    def run(self, progress: bool = True) -> list[dict]:
-        try:
-            self.launch_local()
-        except BaseException:
-            self.shutdown()
-            raise
-        return super().run(progress)
-
-    def launch_local(self) -> None:
-        """Start the simulator and every node as child processes (the local cluster)."""
-        self.cluster = LocalCluster(self.run_dir.path / "logs")
-        common = ["--connect", self.endpoint, "--run", self.keys.run]
-        sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
-        sim_dir.mkdir(exist_ok=True)
-        nodes.mkdir(exist_ok=True)
-        for process in self.expected:
-            name = process.name
-            if process.role == SIMULATOR:
-                args, nice = ["sim", *common, "--save-dir", str(sim_dir)], 0
-            else:
-                args = ["node", "--agent", str(process.index), *common, "--save-dir", str(nodes)]
-                nice = self.cfg.node_niceness
-            args += self.credentials_args(name)
-            self.cluster.spawn(name, args, nice=nice, wrap=self._wrap(name))

@@ -261,6 +261,36 @@ def _san(host: str):
         return x509.DNSName(host)
 
 
+def secure_router(
+    directory: Path, kind: str, keys: KeySpace, hoods: list[tuple[int, ...]], endpoint: str
+) -> tuple[dict, str]:
+    """Credentials of ``kind`` ("usrpwd" or "mtls") for every process of a run and the
+    router's Zenoh config fragment with its access control; returns the fragment (also
+    kept in ``directory``/router.json for reference) and the router's endpoint."""
+    names = process_names(len(hoods))
+    if kind == "usrpwd":
+        subjects = write_usrpwd(directory, names, keys.run)
+        router = usrpwd_router(directory)
+    else:
+        host = endpoint.partition("/")[2].rsplit(":", 1)[0]
+        subjects = write_certificates(directory, names, sorted({host, "localhost", "127.0.0.1"}))
+        router = mtls_router(directory)
+        endpoint = tls_endpoint(endpoint)
+    fragment = {**router, "access_control": access_control(keys, hoods, subjects)}
+    (directory / "router.json").write_text(json.dumps(fragment, indent=2))
+    return fragment, endpoint
+
+
+def credentials_args(directory: Path, name: str) -> list[str]:
+    """The flags that hand process ``name`` its credentials and keyring."""
+    return [
+        "--credentials",
+        str(directory / f"{name}.json"),
+        "--keyring",
+        str(directory / keyring_file(name)),
+    ]
+
+
 def write_private(path: Path, text: str) -> None:
     """Write ``text`` to a file only its owner can read."""
     path.unlink(missing_ok=True)

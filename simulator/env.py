@@ -15,7 +15,14 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from simulator.interface import COST_MODES, ActionError, Box, MultiAgentVecEnv, StepResult
+from simulator.interface import (
+    COST_MODES,
+    ActionError,
+    Box,
+    CopyEpisodes,
+    MultiAgentVecEnv,
+    StepResult,
+)
 from simulator.readout import BODY_FEATURES, Reader, Snapshot
 from simulator.tasks import AnyTask, TaskSpec, make_task
 from simulator.wireless import WirelessSpec, WirelessVecEnv
@@ -68,10 +75,7 @@ class MujocoVecEnv:
         self.datas = [mujoco.MjData(self.model) for _ in range(num_envs)]
         self.dt = float(self.model.opt.timestep) * self.task.frame_skip
         self._resolve_indices()
-        self._rng: list[np.random.Generator] = []
-        self._t = np.zeros(num_envs, dtype=np.int64)
-        self._ep_return = np.zeros(num_envs)
-        self._ep_costs = np.zeros((self.n_agents, num_envs))
+        self.episodes = CopyEpisodes(self.n_agents, num_envs)
         self._snap: Snapshot | None = None
         self.physics_s = 0.0  # wall time spent stepping MuJoCo (the physics limit's share)
 
@@ -151,11 +155,7 @@ class MujocoVecEnv:
 
     def reset(self, seed: int) -> list[np.ndarray]:
         """Reset every copy; copy b draws from a generator seeded by (seed, b)."""
-        copies = range(self.first_copy, self.first_copy + self.num_envs)
-        # the same generators as SeedSequence(seed).spawn(...)[b]
-        self._rng = [
-            np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(b,))) for b in copies
-        ]
+        self.episodes.seed(seed, self.first_copy)
         for b in range(self.num_envs):
             self._reset_copy(b)
         pos, com = self.reader.positions(self.datas)
@@ -186,26 +186,12 @@ class MujocoVecEnv:
         self.physics_s += time.perf_counter() - start
         snap = self.reader.read(self.datas, prev_pos, prev_com, self.dt, with_contact)
         snap.finite &= ~unstable
-        self._t += 1
         reward = self._reward(snap, full)
         terminated = self.task.termination.terminated(snap, self.term_index)
-        truncated = (self._t >= self.episode_length) & ~terminated
         costs = self._costs(snap, terminated)
         reward = np.where(snap.finite, reward, 0.0)
         states = self.states(snap)
-        self._ep_return += reward
-        self._ep_costs += costs
-        result = StepResult(
-            states,
-            reward,
-            costs,
-            terminated,
-            truncated,
-            states,
-            self._ep_return.copy(),
-            self._ep_costs.copy(),
-            self._t.copy(),
-        )
+        result = self.episodes.step(states, reward, costs, terminated, self.episode_length)
         done = result.done
         if done.any():
             result.final_states = [s.copy() for s in states]
@@ -249,10 +235,7 @@ class MujocoVecEnv:
             mujoco.mj_getState(self.model, data, physics[b], spec)
         return {
             "physics": physics,
-            "rng": [r.bit_generator.state for r in self._rng],
-            "t": self._t.copy(),
-            "ep_return": self._ep_return.copy(),
-            "ep_costs": self._ep_costs.copy(),
+            **self.episodes.state_dict(),
             "snapshot": {k: v.copy() for k, v in vars(self._snap).items()},
         }
 
@@ -263,11 +246,7 @@ class MujocoVecEnv:
         for b, data in enumerate(self.datas):
             mujoco.mj_setState(self.model, data, state["physics"][b], spec)
             mujoco.mj_forward(self.model, data)
-        self._rng = [np.random.default_rng() for _ in range(self.num_envs)]
-        for r, s in zip(self._rng, state["rng"]):
-            r.bit_generator.state = s
-        self._t, self._ep_return = state["t"].copy(), state["ep_return"].copy()
-        self._ep_costs = state["ep_costs"].copy()
+        self.episodes.load_state_dict(state)
         self._snap = Snapshot(**{k: v.copy() for k, v in state["snapshot"].items()})
 
     def states(self, snap: Snapshot | None = None) -> list[np.ndarray]:
@@ -280,16 +259,14 @@ class MujocoVecEnv:
     # ------------------------------------------------------------------ internals
 
     def _reset_copy(self, b: int) -> None:
-        data, rng, noise = self.datas[b], self._rng[b], self.task.reset_noise
+        data, rng, noise = self.datas[b], self.episodes.rng[b], self.task.reset_noise
         mujoco.mj_resetData(self.model, data)
         qpos = self.model.qpos0 + rng.uniform(-noise, noise, self.model.nq)
         qvel = noise * rng.standard_normal(self.model.nv)
         n_qpos, n_qvel = self.task.noisy_reset or (self.model.nq, self.model.nv)
         data.qpos[:n_qpos], data.qvel[:n_qvel] = qpos[:n_qpos], qvel[:n_qvel]
         mujoco.mj_forward(self.model, data)
-        self._t[b] = 0
-        self._ep_return[b] = 0.0
-        self._ep_costs[:, b] = 0.0
+        self.episodes.restart(b)
 
     def _validate(self, actions: Sequence[np.ndarray] | Mapping[int, np.ndarray]) -> list:
         if isinstance(actions, Mapping):

@@ -76,6 +76,60 @@ class StepResult:
         return self.terminated | self.truncated
 
 
+class CopyEpisodes:
+    """What every environment keeps per copy besides its own state: the copy's generator
+    (copy b seeded by (seed, b), whatever the grouping), and the step count, return and
+    costs of the episode it is in; with their checkpoint."""
+
+    def __init__(self, n_agents: int, num_envs: int):
+        self.rng: list[np.random.Generator] = []
+        self.t = np.zeros(num_envs, dtype=np.int64)
+        self.ret = np.zeros(num_envs)
+        self.costs = np.zeros((n_agents, num_envs))
+
+    def seed(self, seed: int, first_copy: int) -> None:
+        copies = range(first_copy, first_copy + len(self.t))
+        # the same generators as SeedSequence(seed).spawn(...)[b]
+        self.rng = [
+            np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(b,))) for b in copies
+        ]
+
+    def restart(self, b: int) -> None:
+        self.t[b], self.ret[b], self.costs[:, b] = 0, 0.0, 0.0
+
+    def step(
+        self,
+        states: list[np.ndarray],
+        reward: np.ndarray,
+        costs: np.ndarray,
+        terminated: np.ndarray,
+        episode_length: int,
+    ) -> StepResult:
+        """Count one step of every copy; an episode that reaches ``episode_length`` without
+        terminating is truncated."""
+        self.t += 1
+        self.ret += reward
+        self.costs += costs
+        truncated = (self.t >= episode_length) & ~terminated
+        totals = self.ret.copy(), self.costs.copy(), self.t.copy()
+        return StepResult(states, reward, costs, terminated, truncated, states, *totals)
+
+    def state_dict(self) -> dict:
+        return {
+            "rng": [r.bit_generator.state for r in self.rng],
+            "t": self.t.copy(),
+            "ep_return": self.ret.copy(),
+            "ep_costs": self.costs.copy(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng = [np.random.default_rng() for _ in state["rng"]]
+        for r, s in zip(self.rng, state["rng"], strict=True):
+            r.bit_generator.state = s
+        self.t, self.ret = state["t"].copy(), state["ep_return"].copy()
+        self.costs = state["ep_costs"].copy()
+
+
 class MultiAgentVecEnv(Protocol):
     """B copies of an n-agent task, stepped together; agent i sees its local state s_i."""
 

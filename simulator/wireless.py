@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from simulator.interface import COST_MODES, ActionError, Discrete, StepResult
+from simulator.interface import COST_MODES, ActionError, CopyEpisodes, Discrete, StepResult
 
 ACTIONS = 5  # don't send, or one of the four corner APs
 # the cell offset from (row, col) to the AP an action names: 1 up-left, 2 down-left, 3 up-right,
@@ -166,10 +166,7 @@ class WirelessVecEnv:
         self.q = np.asarray(task.success + (0.0,))  # index -1: no AP
         n, d = task.n_agents, task.deadline
         self.queues = np.zeros((num_envs, n, d), dtype=np.int8)
-        self._rng: list[np.random.Generator] = []
-        self._t = np.zeros(num_envs, dtype=np.int64)
-        self._ep_return = np.zeros(num_envs)
-        self._ep_costs = np.zeros((n, num_envs))
+        self.episodes = CopyEpisodes(n, num_envs)
         self.physics_s = 0.0  # time in step(): the simulation's share
 
     @property
@@ -190,16 +187,13 @@ class WirelessVecEnv:
 
     def reset(self, seed: int) -> list[np.ndarray]:
         """Every copy afresh; copy b draws from a generator seeded by (seed, b)."""
-        copies = range(self.first_copy, self.first_copy + self.num_envs)
-        self._rng = [
-            np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(b,))) for b in copies
-        ]
+        self.episodes.seed(seed, self.first_copy)
         for b in range(self.num_envs):
             self._reset_copy(b)
         return self.states()
 
     def step(self, actions: Sequence[np.ndarray] | Mapping[int, np.ndarray]) -> StepResult:
-        if not self._rng:
+        if not self.episodes.rng:
             raise RuntimeError("call reset(seed) before step()")
         start = time.perf_counter()
         acts = self._validate(actions)  # [B, n]
@@ -210,7 +204,7 @@ class WirelessVecEnv:
         np.add.at(on_ap, (np.arange(self.num_envs)[:, None], aps), 1)
         alone = (aps >= 0) & (np.take_along_axis(on_ap, aps, axis=1) == 1)
         has_packet = self.queues.any(axis=2)
-        draws = np.stack([r.random((2, self.n_agents)) for r in self._rng])  # [B, 2, n]
+        draws = np.stack([r.random((2, self.n_agents)) for r in self.episodes.rng])  # [B, 2, n]
         delivered = alone & has_packet & (draws[:, 0] <= self.q[aps])
         urgent = self.queues.argmax(axis=2)  # the first 1 (where any)
         b, i = np.nonzero(delivered)
@@ -223,25 +217,10 @@ class WirelessVecEnv:
         if self.cost_mode == "team":  # the users' mean, the same for everyone
             attempts = np.broadcast_to(attempts.mean(0), attempts.shape).copy()
         costs = attempts
-        self._t += 1
-        self._ep_return += reward
-        self._ep_costs += costs
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = self._t >= self.episode_length
-        states = self.states()
-        result = StepResult(
-            states,
-            reward,
-            costs,
-            terminated,
-            truncated,
-            states,
-            self._ep_return.copy(),
-            self._ep_costs.copy(),
-            self._t.copy(),
-        )
-        if truncated.any():
-            for b in np.flatnonzero(truncated):
+        never = np.zeros(self.num_envs, dtype=bool)
+        result = self.episodes.step(self.states(), reward, costs, never, self.episode_length)
+        if result.truncated.any():
+            for b in np.flatnonzero(result.truncated):
                 self._reset_copy(b)
             result.states = self.states()
         self.physics_s += time.perf_counter() - start
@@ -258,27 +237,18 @@ class WirelessVecEnv:
     def get_state(self) -> dict:
         return {
             "queues": self.queues.copy(),
-            "rng": [r.bit_generator.state for r in self._rng],
-            "t": self._t.copy(),
-            "ep_return": self._ep_return.copy(),
-            "ep_costs": self._ep_costs.copy(),
+            **self.episodes.state_dict(),
         }
 
     def load_state(self, state: dict) -> None:
         if state["queues"].shape != self.queues.shape:
             raise ValueError("saved env state does not match this task and num_envs")
         self.queues = state["queues"].copy()
-        self._rng = [np.random.default_rng() for _ in range(self.num_envs)]
-        for r, s in zip(self._rng, state["rng"], strict=True):
-            r.bit_generator.state = s
-        self._t, self._ep_return = state["t"].copy(), state["ep_return"].copy()
-        self._ep_costs = state["ep_costs"].copy()
+        self.episodes.load_state_dict(state)
 
     def _reset_copy(self, b: int) -> None:
-        self.queues[b] = self._rng[b].integers(0, 2, self.queues.shape[1:])
-        self._t[b] = 0
-        self._ep_return[b] = 0.0
-        self._ep_costs[:, b] = 0.0
+        self.queues[b] = self.episodes.rng[b].integers(0, 2, self.queues.shape[1:])
+        self.episodes.restart(b)
 
     def _validate(self, actions: Sequence[np.ndarray] | Mapping[int, np.ndarray]) -> np.ndarray:
         if isinstance(actions, Mapping):
