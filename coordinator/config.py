@@ -10,8 +10,8 @@ from pathlib import Path
 from bus.schema import size_limits
 from node.config import LEARNER_TABLES, LEGACY_LAGRANGE_KEYS, LearnerConfig
 from simulator.catalog import Topology, make_topology
-from simulator.env import COST_MODES
 from simulator.graph import GRAPH_KINDS, make_graph
+from simulator.interface import COST_MODES, REWARD_MODES
 from simulator.tasks import TASK_VERSION, TaskError, make_task
 
 TRANSPORTS = ("zenoh", "inproc")
@@ -81,6 +81,7 @@ class RunConfig:
     kappa: int | None = None  # scal-mappo-l default: 1
     graph: str = "body"
     cost_mode: str = "team"
+    reward_mode: str = "team"  # "neighbourhood": the mean own reward within κ hops
     seed: int = 0
     steps: int = 160_000  # total env steps (copies x control steps)
     num_envs: int = 16
@@ -166,10 +167,16 @@ class RunConfig:
         choose("preset", self.preset, PRESETS)
         choose("graph", self.graph, GRAPH_KINDS)
         choose("cost_mode", self.cost_mode, COST_MODES)
+        choose("reward_mode", self.reward_mode, REWARD_MODES)
         choose("order", self.order, ORDERS)
         choose("factor_scope", self.factor_scope, FACTOR_SCOPES)
         choose("transport", self.transport, TRANSPORTS)
-        make_task(self.task)  # raises TaskError listing the known tasks
+        task = make_task(self.task)  # raises TaskError listing the known tasks
+        if self.reward_mode == "neighbourhood" and not getattr(task, "local_rewards", False):
+            raise ConfigError(
+                f"reward_mode neighbourhood needs each agent's own reward, and {self.task} "
+                "has only a team reward; use reward_mode team (or a wireless task)"
+            )
         if self.task_version != TASK_VERSION:
             raise ConfigError(
                 f"task_version {self.task_version} is not this safehop's task version "

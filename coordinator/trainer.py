@@ -170,12 +170,13 @@ class InprocRunner(BaseRunner):
                 result = env.step([a for a, _ in acted])
                 done = result.done
                 finals = self._inputs(result.final_states) if done.any() else inputs
+                rewards = self.topology.rewards(result, self.cfg.reward_mode)
                 for i, lrn in enumerate(self.learners):
                     lrn.record(
                         inputs[i],
                         acted[i][0],
                         acted[i][1],
-                        result.reward,
+                        rewards[i],
                         result.costs[i],
                         result.terminated,
                         done,

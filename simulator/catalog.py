@@ -10,7 +10,7 @@ import numpy as np
 
 from simulator.env import make_env
 from simulator.graph import AgentGraph, make_graph
-from simulator.interface import ActionSpace, Discrete, MultiAgentVecEnv
+from simulator.interface import ActionSpace, Discrete, MultiAgentVecEnv, StepResult
 from simulator.tasks import TaskSpec, make_task, task_names
 
 
@@ -67,6 +67,13 @@ class Topology:
         """Agent ``agent``'s κ-hop input: s_j for j in N_i^κ concatenated in ascending agent
         order, per copy (``states[j]`` is [B, d_j])."""
         return np.concatenate([states[j] for j in self.neighbourhoods[agent]], axis=1)
+
+    def rewards(self, result: StepResult, mode: str) -> list[np.ndarray]:
+        """What each agent learns from this step (``reward_mode``): the team reward, or the
+        mean of the own rewards of the agents within its κ hops."""
+        if mode == "team" or result.rewards is None:
+            return [result.reward] * len(self.neighbourhoods)
+        return [result.rewards[list(hood)].mean(axis=0) for hood in self.neighbourhoods]
 
 
 def make_topology(task_name: str, graph_kind: str, kappa: int | None) -> Topology:

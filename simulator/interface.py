@@ -48,6 +48,9 @@ class Discrete:
 ActionSpace = Box | Discrete
 # how an agent's cost is formed: "team", one cost for all (the benchmark's); "local", its own
 COST_MODES = ("team", "local")
+# what an agent learns from: "team", the team reward; "neighbourhood", the mean of the own
+# rewards r_j of the agents j within its κ hops (Qu et al.'s truncated objective)
+REWARD_MODES = ("team", "neighbourhood")
 
 
 class ActionError(ValueError):
@@ -70,6 +73,9 @@ class StepResult:
     episode_return: np.ndarray  # [B]
     episode_costs: np.ndarray  # [n, B]
     episode_length: np.ndarray  # [B]
+    # each agent's own reward r_i [n, B], where the task has them (the wireless tasks); the
+    # team reward above is their mean. None: the team reward is all there is
+    rewards: np.ndarray | None = None
 
     @property
     def done(self) -> np.ndarray:
@@ -104,15 +110,16 @@ class CopyEpisodes:
         costs: np.ndarray,
         terminated: np.ndarray,
         episode_length: int,
+        rewards: np.ndarray | None = None,
     ) -> StepResult:
         """Count one step of every copy; an episode that reaches ``episode_length`` without
-        terminating is truncated."""
+        terminating is truncated. ``rewards``: the agents' own rewards, if any."""
         self.t += 1
         self.ret += reward
         self.costs += costs
         truncated = (self.t >= episode_length) & ~terminated
         totals = self.ret.copy(), self.costs.copy(), self.t.copy()
-        return StepResult(states, reward, costs, terminated, truncated, states, *totals)
+        return StepResult(states, reward, costs, terminated, truncated, states, *totals, rewards)
 
     def state_dict(self) -> dict:
         return {

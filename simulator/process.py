@@ -72,6 +72,7 @@ def _simulate(bus: Bus, cfg, groups: list, first: int, store: IterationStore) ->
     """The rollouts of iterations first + 1 .. the last, in lock-step with the nodes."""
     n, T = groups[0].n_agents, cfg.rollout_length
     total = cfg.iterations * T
+    topology = cfg.topology()
     actions = _ActionInbox(bus, n)
     for g, env in enumerate(groups):
         states = env.reset(cfg.seed) if first == 0 else env.states()
@@ -88,7 +89,8 @@ def _simulate(bus: Bus, cfg, groups: list, first: int, store: IterationStore) ->
             got = actions.gather(seq, g, timeout)
             clock.acted(seq, g, waited=time.perf_counter() - asked, counted=not boundary)
             result = env.step(got)
-            _publish_states(bus, seq + 1, g, result.states, result)
+            rewards = topology.rewards(result, cfg.reward_mode)
+            _publish_states(bus, seq + 1, g, result.states, result, rewards)
             clock.published(seq + 1, g)
             done = result.done
             returns += result.episode_return[done].tolist()
@@ -156,12 +158,15 @@ class _StepClock:
         return out
 
 
-def _publish_states(bus: Bus, seq: int, group: int, states: list[np.ndarray], result) -> None:
+def _publish_states(
+    bus: Bus, seq: int, group: int, states: list[np.ndarray], result=None, rewards=None
+) -> None:
+    """Agent i's state and, after a step, the reward it learns from and its cost."""
     for i, s in enumerate(states):
         msg = {"seq": seq, "group": group, "state": s}
         if result is not None:
             msg.update(  # float32 is what the learners store
-                reward=result.reward.astype(np.float32),
+                reward=rewards[i].astype(np.float32),
                 cost=result.costs[i].astype(np.float32),
                 terminated=result.terminated,
                 done=result.done,

@@ -69,6 +69,7 @@ class WirelessSpec:
     cost: AttemptCost = AttemptCost()
     termination: NoTermination = NoTermination()
     paper_cost_limit: float | None = None  # the reference publishes no cumulative limit
+    local_rewards: bool = True  # StepResult.rewards: each user's deliveries
     # what the task asks of a run, beneath the config file and --set (coordinator/config.py)
     settings: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -133,6 +134,9 @@ def wireless_task(family: str, rows: int, cols: int) -> WirelessSpec:
         cols=cols,
         success=success,
         settings={
+            # each user learns from the deliveries within its κ hops: the team mean would
+            # bury its own effect under the other n - 1 users' luck
+            "reward_mode": "neighbourhood",
             "cost_mode": "local",  # each user's own attempts against its own limit
             "gamma": 0.7,  # the reference's discount
             # half the steps: about the packets that arrive (p = 0.5), so sending on an empty
@@ -218,7 +222,9 @@ class WirelessVecEnv:
             attempts = np.broadcast_to(attempts.mean(0), attempts.shape).copy()
         costs = attempts
         never = np.zeros(self.num_envs, dtype=bool)
-        result = self.episodes.step(self.states(), reward, costs, never, self.episode_length)
+        result = self.episodes.step(
+            self.states(), reward, costs, never, self.episode_length, local_reward.T.copy()
+        )
         if result.truncated.any():
             for b in np.flatnonzero(result.truncated):
                 self._reset_copy(b)

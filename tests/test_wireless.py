@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from coordinator.config import PRESETS
+from coordinator.config import PRESETS, ConfigError, load_config
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from simulator.env import ActionError, make_env, make_groups
@@ -188,3 +188,21 @@ def test_every_preset_trains_a_categorical_policy_on_the_wireless_task(tmp_path,
     rows = RunDir(tmp_path / preset).read_metrics()
     assert len(rows) == 1 and int(rows[0]["episodes"]) == 20  # 4 copies x 5 episodes of 12
     assert float(rows[0]["kl.0"]) != 0.0  # the policy moved
+
+
+def test_each_user_learns_from_the_deliveries_within_its_kappa_hops():
+    topology = load_config(None, {"task": "wireless_2x3", "kappa": 1}).topology()
+    env = _env("wireless_2x3", q=1.0, p=0.0)
+    env.queues[0] = 1
+    result = _step(env, [4, 0, 0, 0, 0, 0])  # user 0 alone delivers
+    assert result.rewards[:, 0].tolist() == [1, 0, 0, 0, 0, 0] and result.reward[0] == 1 / 6
+    hood = topology.rewards(result, "neighbourhood")
+    # user 0's hood is {0, 1, 3, 4}; user 2's is {1, 2, 4, 5}
+    assert hood[0][0] == 1 / 4 and hood[2][0] == 0.0
+    assert all(r[0] == 1 / 6 for r in topology.rewards(result, "team"))
+
+
+def test_neighbourhood_rewards_need_a_task_that_has_them():
+    with pytest.raises(ConfigError, match="only a team reward"):
+        load_config(None, {"task": "manyagent_ant_6x1", "reward_mode": "neighbourhood"})
+    assert load_config(None, {"task": "wireless_5x5"}).reward_mode == "neighbourhood"
