@@ -81,7 +81,7 @@ class RunConfig:
     kappa: int | None = None  # scal-mappo-l default: 1
     graph: str = "body"
     cost_mode: str = "team"
-    reward_mode: str = "team"  # "neighbourhood": the mean own reward within κ hops
+    reward_mode: str = "team"  # or "neighbourhood" (mean own reward within κ hops), "own"
     seed: int = 0
     steps: int = 160_000  # total env steps (copies x control steps)
     num_envs: int = 16
@@ -172,9 +172,9 @@ class RunConfig:
         choose("factor_scope", self.factor_scope, FACTOR_SCOPES)
         choose("transport", self.transport, TRANSPORTS)
         task = make_task(self.task)  # raises TaskError listing the known tasks
-        if self.reward_mode == "neighbourhood" and not getattr(task, "local_rewards", False):
+        if self.reward_mode != "team" and not getattr(task, "local_rewards", False):
             raise ConfigError(
-                f"reward_mode neighbourhood needs each agent's own reward, and {self.task} "
+                f"reward_mode {self.reward_mode} needs each agent's own reward, and {self.task} "
                 "has only a team reward; use reward_mode team (or a wireless task)"
             )
         if self.task_version != TASK_VERSION:

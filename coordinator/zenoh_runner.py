@@ -29,6 +29,11 @@ class ProcessLost(RuntimeError):
     pass
 
 
+class WaitTimedOut(ProcessLost):
+    """A wait of the coordinator's ran out: the cluster is silent, though no process is
+    known to be lost."""
+
+
 class ZenohRunner(BaseRunner):
     def __init__(
         self,
@@ -224,7 +229,7 @@ class ZenohRunner(BaseRunner):
                     ready=True,
                     epoch=self.position.epoch,
                 )
-            except ProcessLost:
+            except WaitTimedOut:  # (a process lost meanwhile starts the recovery over)
                 silent = sorted(map(str, waiting))  # who never got ready: lost, start over
                 self._stalled(COORDINATOR, {"what": "no ready", "suspects": silent})
             waiting.discard(ProcessId.from_reporter(peer))
@@ -257,7 +262,7 @@ class ZenohRunner(BaseRunner):
             if time.monotonic() > deadline:
                 message = f"coordinator: no {what} within {timeout:.0f} s"
                 # once the run is under way a silent cluster is rewound, like a lost process
-                raise ProcessLost(message) if self.started else TimeoutError(message)
+                raise WaitTimedOut(message) if self.started else TimeoutError(message)
             try:
                 item = self.bus.recv(0.2)
             except TimeoutError:

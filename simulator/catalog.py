@@ -69,10 +69,12 @@ class Topology:
         return np.concatenate([states[j] for j in self.neighbourhoods[agent]], axis=1)
 
     def rewards(self, result: StepResult, mode: str) -> list[np.ndarray]:
-        """What each agent learns from this step (``reward_mode``): the team reward, or the
-        mean of the own rewards of the agents within its κ hops."""
+        """What each agent learns from this step (``reward_mode``): the team reward, the
+        mean of the own rewards of the agents within its κ hops, or its own reward."""
         if mode == "team" or result.rewards is None:
             return [result.reward] * len(self.neighbourhoods)
+        if mode == "own":
+            return list(result.rewards)
         return [result.rewards[list(hood)].mean(axis=0) for hood in self.neighbourhoods]
 
 

@@ -49,8 +49,9 @@ ActionSpace = Box | Discrete
 # how an agent's cost is formed: "team", one cost for all (the benchmark's); "local", its own
 COST_MODES = ("team", "local")
 # what an agent learns from: "team", the team reward; "neighbourhood", the mean of the own
-# rewards r_j of the agents j within its κ hops (Qu et al.'s truncated objective)
-REWARD_MODES = ("team", "neighbourhood")
+# rewards r_j of the agents j within its κ hops (Qu et al.'s truncated objective); "own",
+# its own reward r_i
+REWARD_MODES = ("team", "neighbourhood", "own")
 
 
 class ActionError(ValueError):

@@ -142,6 +142,9 @@ def wireless_task(family: str, rows: int, cols: int) -> WirelessSpec:
             # half the steps: about the packets that arrive (p = 0.5), so sending on an empty
             # queue has to go; ours, the reference publishes none
             "cost_limit": 6.0,
+            # a delivery is worth far less per step than an attempt costs: MuJoCo's λ₀ of
+            # 0.78 silences every user before the reward is learnt; λ rises from 0 instead
+            "lagrange": {"init": 0.0},
         },
     )
 

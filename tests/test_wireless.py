@@ -200,6 +200,7 @@ def test_each_user_learns_from_the_deliveries_within_its_kappa_hops():
     # user 0's hood is {0, 1, 3, 4}; user 2's is {1, 2, 4, 5}
     assert hood[0][0] == 1 / 4 and hood[2][0] == 0.0
     assert all(r[0] == 1 / 6 for r in topology.rewards(result, "team"))
+    assert [r[0] for r in topology.rewards(result, "own")] == [1, 0, 0, 0, 0, 0]
 
 
 def test_neighbourhood_rewards_need_a_task_that_has_them():
