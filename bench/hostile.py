@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from bus.codec import decode, encode
-from bus.integrity import Keyring
+from bus.integrity import Keyring, code_of
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace
 from bus.schema import Header, unwrap, wrap
 from bus.session import RawSession
@@ -87,7 +87,8 @@ class Fuzzer:
         kind, _ = self.keys.parse(key)
         try:
             header, body = unwrap(kind, decode(real[: -TAIL - 10]))
-        except ValueError:  # a CodecError: not a message of the run (the stranger's own echo)
+            code_of(header.sender)
+        except ValueError:  # not a message of the run: the stranger's own echo, mangled
             return []
 
         def sealed(head: Header, message, raw: bool = False) -> bytes:
