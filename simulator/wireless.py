@@ -134,9 +134,10 @@ def wireless_task(family: str, rows: int, cols: int) -> WirelessSpec:
         cols=cols,
         success=success,
         settings={
-            # each user learns from the deliveries within its κ hops: the team mean would
-            # bury its own effect under the other n - 1 users' luck
-            "reward_mode": "neighbourhood",
+            # each user learns from its own deliveries (it sees its neighbours' queues): the
+            # team mean, or even the mean over its κ hops, buries its effect under the other
+            # users' luck, while its cost is all its own (docs/tasks.md)
+            "reward_mode": "own",
             "cost_mode": "local",  # each user's own attempts against its own limit
             "gamma": 0.7,  # the reference's discount
             # half the steps: about the packets that arrive (p = 0.5), so sending on an empty

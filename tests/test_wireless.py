@@ -206,4 +206,4 @@ def test_each_user_learns_from_the_deliveries_within_its_kappa_hops():
 def test_neighbourhood_rewards_need_a_task_that_has_them():
     with pytest.raises(ConfigError, match="only a team reward"):
         load_config(None, {"task": "manyagent_ant_6x1", "reward_mode": "neighbourhood"})
-    assert load_config(None, {"task": "wireless_5x5"}).reward_mode == "neighbourhood"
+    assert load_config(None, {"task": "wireless_5x5"}).reward_mode == "own"
