@@ -94,7 +94,7 @@ def compound_factor(ratios: list[np.ndarray]) -> np.ndarray | None:
     return factor
 
 
-ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8
+ADAM_BETA1, ADAM_EPS = 0.9, 1e-8
 
 
 @dataclass
@@ -104,7 +104,7 @@ class LagrangeMultiplier:
     - "mappo-l" (MAPPO-L / SafePO's multi-agent scripts), per minibatch:
       λ ← max(0, λ + α_λ((1−γ)(J_c − d) + mean(r · A_c)));
     - "adam" (SafePO's and OmniSafe's PPO-Lag), per iteration: one Adam step of size α_λ on
-      the loss −λ·(J_c − d), then λ projected onto [0, λ_max];
+      the loss −λ·(J_c − d) (β₁ 0.9, β₂ ``beta2``), then λ projected onto [0, λ_max];
     - "pid" (Stooke et al., 2020), per iteration, on the error e = (J_c − d)/max(d, 1)
       normalised by the limit: I ← clip(I + e, 0, λ_max/K_i) (no windup either way),
       λ = clip(K_p e + K_i I + K_d max(0, e − e_prev), 0, λ_max).
@@ -119,6 +119,7 @@ class LagrangeMultiplier:
     ki: float = 0.01
     kd: float = 0.01
     max_value: float = 100.0
+    beta2: float = 0.999
     integral: float = 0.0
     prev_error: float = 0.0
     adam_m: float = 0.0
@@ -137,6 +138,7 @@ class LagrangeMultiplier:
             ki=cfg.ki,
             kd=cfg.kd,
             max_value=cfg.max,
+            beta2=cfg.beta2,
         )
 
     @property
@@ -163,7 +165,7 @@ class LagrangeMultiplier:
         self.value = min(max(0.0, raw), self.max_value)
 
     def _adam_step(self, grad: float) -> None:
-        b1, b2 = ADAM_BETAS
+        b1, b2 = ADAM_BETA1, self.beta2
         self.adam_t += 1
         self.adam_m = b1 * self.adam_m + (1 - b1) * grad
         self.adam_v = b2 * self.adam_v + (1 - b2) * grad * grad

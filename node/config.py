@@ -34,6 +34,9 @@ class LagrangeConfig:
     ki: float = 0.01
     kd: float = 0.01
     max: float = 100.0  # adam and pid: λ is kept in [0, max]
+    # adam: the decay of its second moment. 0.999 (torch's, SafePO's) remembers ~1000
+    # iterations, so the large errors of a run's start keep damping its late steps
+    beta2: float = 0.999
     # J_c: "episodes", the mean cost of the episodes that ended in the rollout (MAPPO-L);
     # "rate", the mean per-step cost times the episode length, so ending early does not help;
     # "window", that rate over the last episode length of steps (several short rollouts), so
@@ -53,6 +56,8 @@ class LagrangeConfig:
         for name in ("init", "lr", "kp", "ki", "kd", "max"):
             if getattr(self, name) < 0:
                 raise ValueError(f"learner.lagrange.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.beta2 < 1:
+            raise ValueError(f"learner.lagrange.beta2 must lie in [0, 1), got {self.beta2}")
 
 
 @dataclass

@@ -114,3 +114,20 @@ def test_running_norm_matches_numpy():
     assert norm.mean == pytest.approx(data.mean(), rel=1e-3)
     assert norm.std == pytest.approx(data.std(), rel=1e-3)
     np.testing.assert_allclose(norm.denormalize(norm.normalize(data)), data)
+
+
+def test_a_short_second_moment_lets_late_errors_move_lambda_at_full_step():
+    """100 iterations of J_c 450 over the limit, then 100 at 25 over: with β₂ = 0.999 the
+    early errors still damp the late steps to a sixth of α_λ; with β₂ = 0.9 λ is back near
+    α_λ per iteration within a few dozen (0.026 on average over the hundred)."""
+    moved = {}
+    for beta2 in (0.999, 0.9):
+        lag = LagrangeMultiplier(rule="adam", value=0.0, lr=0.035, beta2=beta2, max_value=1e9)
+        for _ in range(100):
+            lag.iteration_step(episode_cost=475.0, limit=25.0)
+        before = lag.value
+        for _ in range(100):
+            lag.iteration_step(episode_cost=50.0, limit=25.0)
+        moved[beta2] = (lag.value - before) / 100
+    assert moved[0.9] > 0.7 * 0.035
+    assert moved[0.999] < 0.2 * 0.035
