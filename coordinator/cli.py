@@ -345,7 +345,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--connect", help="the coordinator, tcp/HOST:PORT")
         p.add_argument("--run", required=True, help="the run id (the run directory's name)")
         if name == "node":
-            p.add_argument("--agent", type=int, required=True)
+            p.add_argument(
+                "--agent",
+                required=True,
+                help="the agent: 3; or several in this process, 0-7 or 0,2,5 (each in its "
+                "own thread and session; give --credentials and --keyring with {agent})",
+            )
         p.add_argument(
             "--save-dir",
             help="keep this process's state of every iteration here (a restarted process "

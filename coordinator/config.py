@@ -113,6 +113,9 @@ class RunConfig:
     # local cluster: run the simulator and node i in the network namespaces <netns>sim and
     # <netns>n<i> (made by `safehop netns up`); "" runs them where the coordinator runs
     netns: str = ""
+    # local cluster: agents per node process (each in its own thread and session); None
+    # picks as many as the machine's memory needs (coordinator/runners.py)
+    agents_per_process: int | None = None
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     # ---------------------------------------------------------------- derived
@@ -197,6 +200,13 @@ class RunConfig:
         if not 1 <= self.env_groups <= self.num_envs:
             raise ConfigError(
                 f"env_groups must lie in 1..num_envs ({self.num_envs}), got {self.env_groups}"
+            )
+        if self.agents_per_process is not None and self.agents_per_process < 1:
+            raise ConfigError(f"agents_per_process must be >= 1, got {self.agents_per_process}")
+        if self.netns and (self.agents_per_process or 1) > 1:
+            raise ConfigError(
+                "netns puts each agent's process in its own namespace; it needs "
+                "agents_per_process = 1"
             )
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"episode_length must be >= 1, got {self.episode_length}")
@@ -356,7 +366,7 @@ def _with_preset_update(cfg: RunConfig, given: bool) -> RunConfig:
 
 
 def _check_types(cfg: RunConfig) -> None:
-    for name in ("kappa", "episode_length"):
+    for name in ("kappa", "episode_length", "agents_per_process"):
         value = getattr(cfg, name)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
             raise ConfigError(f"{name} must be an integer, got {value!r}")

@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
+import threading
+import traceback
 from pathlib import Path
 
 from bus.control import START, Position
@@ -29,20 +32,76 @@ def run_process(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _terminate)
     die_with_parent()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    keys = KeySpace(args.run)
-    name = "simulator" if args.role == "sim" else f"node {args.agent}"
+    if args.role == "sim":
+        return _serve(args, None)
     try:
-        who = sender("sim") if args.role == "sim" else sender("node", args.agent)
-        extra = load_fragment(args.credentials) if args.credentials else None
+        agents = parse_agents(args.agent)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        return 2
+    return _serve(args, agents[0]) if len(agents) == 1 else _host(args, agents)
+
+
+def parse_agents(spec: str) -> list[int]:
+    """``--agent``: one agent (3), a range (0-7) or a list (0,2,5)."""
+    agents: list[int] = []
+    try:
+        for part in str(spec).split(","):
+            first, dash, last = part.partition("-")
+            agents += range(int(first), int(last if dash else first) + 1)
+    except ValueError:
+        raise ValueError(
+            f"--agent {spec!r}: write an agent (3), a range (0-7) or a list (0,2,5)"
+        ) from None
+    if not agents or len(set(agents)) != len(agents) or min(agents) < 0:
+        raise ValueError(f"--agent {spec!r}: name each agent once, none negative")
+    return agents
+
+
+def _host(args: argparse.Namespace, agents: list[int]) -> int:
+    """Several agents in this process, each in a thread with its own session, identity,
+    keys, learner, checkpoint and traffic counters. One that fails takes the process down,
+    so that the coordinator sees every agent it hosts lost and restarts it."""
+    codes: dict[int, int] = {}
+
+    def one(agent: int) -> None:
+        try:
+            codes[agent] = _serve(args, agent)
+        except SystemExit:  # stopped by the coordinator
+            codes[agent] = 0
+        except BaseException:
+            traceback.print_exc()
+            codes[agent] = 1
+        if codes[agent]:
+            sys.stdout.flush()
+            os._exit(1)
+
+    threads = [threading.Thread(target=one, args=(a,), daemon=True) for a in agents]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return max(codes.values())
+
+
+def _serve(args: argparse.Namespace, agent: int | None) -> int:
+    """One agent (or the simulator, ``agent`` None) from connecting to the end of the run."""
+    keys = KeySpace(args.run)
+    name = "simulator" if agent is None else f"node {agent}"
+    credentials, keyring = (_own(path, agent) for path in (args.credentials, args.keyring))
+    try:
+        who = sender("sim") if agent is None else sender("node", agent)
+        extra = load_fragment(credentials) if credentials else None
+        connect = args.connect
         if args.zenoh_config:
-            args.connect = args.connect or endpoint_of(args.zenoh_config, "client")
-        elif not args.connect:
+            connect = connect or endpoint_of(args.zenoh_config, "client")
+        elif not connect:
             raise ValueError("give --connect tcp/HOST:PORT (or a --zenoh-config file)")
-        ring = Keyring.load(args.keyring, who) if args.keyring else None
+        ring = Keyring.load(keyring, who) if keyring else None
         with Bus(
             keys,
             "client",
-            args.connect,
+            connect,
             sender=who,
             extra=extra,
             config_file=args.zenoh_config,
@@ -59,21 +118,27 @@ def run_process(args: argparse.Namespace) -> int:
             position = Position.from_bytes(bus.fetch(keys.ctl("position"), CONFIG_FETCH_TIMEOUT_S))
             where = "" if position == START else f", resuming after iteration {position.iteration}"
             print(
-                f"{name}: run {args.run}, task {cfg.task}, connected to {args.connect}{where}",
+                f"{name}: run {args.run}, task {cfg.task}, connected to {connect}{where}",
                 flush=True,
             )
             save_dir = Path(args.save_dir) if args.save_dir else None
-            if args.role == "sim":
+            if agent is None:
                 from simulator.process import run_simulator
 
                 run_simulator(bus, cfg, cfg.startup_timeout_s, save_dir, position)
             else:
-                _node(bus, cfg, topology, args, save_dir, position)
+                _node(bus, cfg, topology, agent, save_dir, position)
     except (TimeoutError, ConnectionError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         return 1
     print(f"{name}: finished", flush=True)
     return 0
+
+
+def _own(path: str | None, agent: int | None) -> str | None:
+    """A credentials or keyring path, with ``{agent}`` filled in for a process that hosts
+    several agents (RUN_DIR/secure/node_{agent}.json)."""
+    return path.replace("{agent}", str(agent)) if path and agent is not None else path
 
 
 def _run_key(bus: Bus, keys: KeySpace, cfg) -> bytes:
@@ -88,10 +153,10 @@ def _run_key(bus: Bus, keys: KeySpace, cfg) -> bytes:
     return key
 
 
-def _node(bus: Bus, cfg, topology, args: argparse.Namespace, save_dir: Path | None, position):
+def _node(bus: Bus, cfg, topology, agent: int, save_dir: Path | None, position) -> None:
     from node.process import run_node
 
     task = make_task(cfg.task)
-    if not 0 <= args.agent < task.n_agents:
-        raise ValueError(f"--agent {args.agent}: {task.name} has agents 0..{task.n_agents - 1}")
-    run_node(bus, args.agent, cfg, topology, save_dir, position)
+    if not 0 <= agent < task.n_agents:
+        raise ValueError(f"--agent {agent}: {task.name} has agents 0..{task.n_agents - 1}")
+    run_node(bus, agent, cfg, topology, save_dir, position)

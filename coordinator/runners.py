@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
-from bus.keys import SIMULATOR
+from bus.keys import SIMULATOR, ProcessId
 from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir
@@ -25,21 +26,54 @@ class LocalClusterRunner(ZenohRunner):
         return super().run(progress)
 
     def launch_local(self) -> None:
-        """Start the simulator and every node as child processes (the local cluster)."""
+        """Start the simulator and the nodes as child processes (the local cluster): one
+        agent per node process, or ``agents_per_process`` (when unset, as many as the
+        memory needs: ``auto_agents_per_process``)."""
         self.cluster = LocalCluster(self.run_dir.path / "logs")
         common = ["--connect", self.endpoint, "--run", self.keys.run]
         sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
         sim_dir.mkdir(exist_ok=True)
         nodes.mkdir(exist_ok=True)
-        for process in self.expected:
-            name = process.name
-            if process.role == SIMULATOR:
-                args, nice = ["sim", *common, "--save-dir", str(sim_dir)], 0
-            else:
-                args = ["node", "--agent", str(process.index), *common, "--save-dir", str(nodes)]
-                nice = self.cfg.node_niceness
-            args += self.credentials_args(name)
-            self.cluster.spawn(name, args, nice=nice, wrap=self._wrap(name))
+        sim = ["sim", *common, "--save-dir", str(sim_dir), *self.credentials_args(SIMULATOR)]
+        self.cluster.spawn(SIMULATOR, sim, wrap=self._wrap(SIMULATOR))
+        n = self.task.n_agents
+        per = self.cfg.agents_per_process or (1 if self.cfg.netns else auto_agents_per_process(n))
+        if per > 1:
+            print(f"{n} agents in node processes of {per} each", flush=True)
+        for group in agent_groups(n, per):
+            first, last, single = group[0], group[-1], len(group) == 1
+            name = ProcessId.node(first).name if single else f"nodes_{first}-{last}"
+            args = ["node", "--agent", str(first) if single else f"{first}-{last}", *common]
+            args += ["--save-dir", str(nodes)]
+            args += self.credentials_args(name if single else "node_{agent}")  # per agent
+            self.cluster.spawn(name, args, nice=self.cfg.node_niceness, wrap=self._wrap(name))
+            self.hosts.update({ProcessId.node(a): name for a in group})
+
+
+def agent_groups(n: int, per: int) -> list[list[int]]:
+    """Agents 0 .. n-1 in consecutive groups of ``per`` (the last may be smaller)."""
+    return [list(range(first, min(first + per, n))) for first in range(0, n, per)]
+
+
+PROCESS_MB = 600  # a node process's footprint, with room: torch alone is about 220 MB
+
+
+def auto_agents_per_process(n: int) -> int:
+    """One agent per node process while the processes fit in half the available memory;
+    beyond that, as few processes as do."""
+    processes = max(1, int(available_mb() * 0.5 // PROCESS_MB))
+    return max(1, -(-n // processes))
+
+
+def available_mb() -> float:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
 
 
 RUNNERS: dict[str, type[BaseRunner]] = {"inproc": InprocRunner, "zenoh": LocalClusterRunner}

@@ -88,6 +88,7 @@ class ZenohRunner(BaseRunner):
         ]:
             self.bus.subscribe(key)
         self.cluster: LocalCluster | None = None
+        self.hosts: dict[ProcessId, str] = {}  # the local-cluster child that runs each agent
         self.started = False
         self.node_zids: dict[int, str] = {}
         self._stash: list[tuple[str, str, dict]] = []
@@ -112,6 +113,10 @@ class ZenohRunner(BaseRunner):
 
     def credentials_args(self, name: str) -> list[str]:
         return security.credentials_args(self.secure_dir, name) if self.cfg.secure != "off" else []
+
+    def host_of(self, process: ProcessId) -> str:
+        """The local-cluster child that runs ``process`` (several agents may share one)."""
+        return self.hosts.get(process, process.name)
 
     @property
     def expected(self) -> list[ProcessId]:
@@ -213,8 +218,9 @@ class ZenohRunner(BaseRunner):
         )
         for process in names:
             self.ledger.restarted(process.name, self.iteration)
-            if self.cluster is not None:
-                self.cluster.restart(process.name)
+        if self.cluster is not None:
+            for host in dict.fromkeys(self.host_of(p) for p in names):
+                self.cluster.restart(host)
         waiting = set(self.expected)
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         while waiting:
@@ -281,7 +287,7 @@ class ZenohRunner(BaseRunner):
         for process in suspects:
             if self.cluster is None:
                 continue  # a process started by hand is restarted by hand
-            self.cluster.kill(process.name)
+            self.cluster.kill(self.host_of(process))
             deadline = time.monotonic() + TOKEN_GONE_S
             while time.monotonic() < deadline:  # its liveliness token goes with it, and
                 with self._alive_lock:  # _on_alive counts it as lost

@@ -7,6 +7,7 @@ The κ-hop input of agent i is the concatenation s_j for j in N_i^κ in ascendin
 
 from __future__ import annotations
 
+import threading
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -19,6 +20,8 @@ from node.config import LearnerConfig
 from node.rules import make_update_rule
 from node.update import Batch
 from simulator.interface import ActionSpace, Box, Discrete
+
+_INIT_LOCK = threading.Lock()
 
 
 @dataclass
@@ -103,10 +106,11 @@ class Learner:
         self.agent, self.cfg = agent, cfg
         act_dim = action_space.dim if isinstance(action_space, Box | Discrete) else action_space
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        torch.manual_seed(seed)
-        self.actor = make_actor(action_space, obs_dim, cfg)
-        self.critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
-        self.cost_critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
+        with _INIT_LOCK:  # torch's global generator: agents hosted in threads take turns
+            torch.manual_seed(seed)
+            self.actor = make_actor(action_space, obs_dim, cfg)
+            self.critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
+            self.cost_critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
         # fused Adam: one kernel per step instead of a dozen ops per parameter
         self.actor_opt = torch.optim.Adam(
             self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5, fused=True

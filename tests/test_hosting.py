@@ -1,0 +1,60 @@
+"""Several agents per node process (agents_per_process): each agent keeps its own session,
+keys, learner, checkpoint and traffic counters, the run is bit-identical to in-process, a
+killed host process is restarted with all its agents, and a secure run gives each agent its
+own credentials."""
+
+import json
+
+import pytest
+
+from coordinator.config import ConfigError, load_config
+from coordinator.process import parse_agents
+from coordinator.rundir import RunDir
+from coordinator.runners import agent_groups, start_run
+from tests.cluster_util import cfg, deterministic
+from tests.test_recovery import assert_same_run, kill_during_second_rollout
+
+OVER = {"task": "wireless_2x3", "kappa": 1, "episode_length": None, "rollout_length": 60}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    path = tmp_path_factory.mktemp("hosting") / "inproc"
+    start_run(cfg("inproc", **OVER, steps=960), path).run(progress=False)
+    return RunDir(path)
+
+
+def test_agents_are_grouped_and_named_once():
+    assert agent_groups(7, 3) == [[0, 1, 2], [3, 4, 5], [6]]
+    assert parse_agents("3") == [3] and parse_agents("0-2,5") == [0, 1, 2, 5]
+    for bad in ("x", "1,1", "2-"):
+        with pytest.raises(ValueError, match="--agent"):
+            parse_agents(bad)
+    with pytest.raises(ConfigError, match="agents_per_process must be >= 1"):
+        load_config(None, {"agents_per_process": 0})
+
+
+def test_a_killed_host_of_three_agents_is_restarted_and_the_run_is_unchanged(
+    tmp_path, reference
+):
+    run = start_run(cfg("zenoh", **OVER, steps=960, agents_per_process=3), tmp_path / "hosted")
+    killed: list[int] = []
+    thread = kill_during_second_rollout(run, "nodes_0-2", killed)
+    run.run(progress=False)
+    thread.join(timeout=5)
+    assert sorted(run.cluster.children) == ["nodes_0-2", "nodes_3-5", "sim"]
+    assert killed and run.restarts == 1
+    assert_same_run(tmp_path / "hosted", reference)
+    resources = json.loads((tmp_path / "hosted" / "resources.json").read_text())
+    assert sorted(resources["peak_rss_mb"]) == sorted(
+        ["coordinator", "sim"] + [f"node_{i}" for i in range(6)]
+    )
+
+
+def test_a_secure_run_gives_each_hosted_agent_its_own_credentials(tmp_path, reference):
+    over = {**OVER, "steps": 960, "agents_per_process": 2, "secure": "usrpwd"}
+    run = start_run(cfg("zenoh", **over), tmp_path / "secure")
+    run.run(progress=False)
+    assert sorted(run.cluster.children) == ["nodes_0-1", "nodes_2-3", "nodes_4-5", "sim"]
+    rows = RunDir(tmp_path / "secure").read_metrics()
+    assert deterministic(rows) == deterministic(reference.read_metrics())
