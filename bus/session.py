@@ -7,6 +7,7 @@ import contextlib
 import json
 import logging
 import queue
+import threading
 import time
 from collections.abc import Callable
 
@@ -328,10 +329,18 @@ class Bus:
         """Router only: key -> client zids subscribed to it, from the router's admin space."""
         out: dict[str, list[str]] = {}
         prefix = f"@/{self.zid}/router/subscriber/"
-        for reply in self.session.get(prefix + "**"):
+        done = threading.Event()
+
+        def keep(reply) -> None:
             if reply.ok is not None:
                 key = str(reply.ok.key_expr).removeprefix(prefix)
                 out[key] = json.loads(reply.ok.payload.to_bytes()).get("clients", [])
+
+        # a callback, not the default channel: with hundreds of subscriptions the replies
+        # overflow a bounded channel, and the router's own get then never completes
+        self.session.get(prefix + "**", zenoh.handlers.Callback(keep, done.set), timeout=10.0)
+        if not done.wait(30.0):
+            raise TimeoutError("the router's admin space did not answer within 30 s")
         return out
 
     def close(self) -> None:

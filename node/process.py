@@ -97,8 +97,9 @@ class _Node:
         for seq in range(start, total + 1):
             boundary = seq > start and seq % T == 0
             # twice the simulator's wait: when a peer stalls, the simulator (which knows who
-            # is missing) gives up first and names it
-            wait = cfg.train_timeout_s if seq % T == 0 else 2 * cfg.step_timeout_s
+            # is missing) gives up first and names it. The states of a rollout's first step
+            # come only once every agent has updated and acted: that wait spans training
+            wait = cfg.train_timeout_s if seq % T in (0, 1) else 2 * cfg.step_timeout_s
             for g, copies in enumerate(self.slices):
                 msgs = self.inbox.states(seq, g, wait)
                 inputs[g] = self._inputs(msgs, "state")

@@ -34,9 +34,7 @@ def test_agents_are_grouped_and_named_once():
         load_config(None, {"agents_per_process": 0})
 
 
-def test_a_killed_host_of_three_agents_is_restarted_and_the_run_is_unchanged(
-    tmp_path, reference
-):
+def test_a_killed_host_of_three_agents_is_restarted_and_the_run_is_unchanged(tmp_path, reference):
     run = start_run(cfg("zenoh", **OVER, steps=960, agents_per_process=3), tmp_path / "hosted")
     killed: list[int] = []
     thread = kill_during_second_rollout(run, "nodes_0-2", killed)
@@ -58,3 +56,12 @@ def test_a_secure_run_gives_each_hosted_agent_its_own_credentials(tmp_path, refe
     assert sorted(run.cluster.children) == ["nodes_0-1", "nodes_2-3", "nodes_4-5", "sim"]
     rows = RunDir(tmp_path / "secure").read_metrics()
     assert deterministic(rows) == deterministic(reference.read_metrics())
+
+
+def test_a_sequential_update_longer_than_the_step_wait_does_not_stall_the_next_step(tmp_path):
+    # 6 agents update one after another for several seconds, beyond the nodes' 2 x 2 s wait
+    # for a step: the first states after training come only once the last agent has acted
+    over = {**OVER, "steps": 480, "step_timeout_s": 2.0, "learner.epochs": 40}
+    run = start_run(cfg("zenoh", **over), tmp_path / "slow")
+    run.run(progress=False)
+    assert run.restarts == 0 and len(RunDir(tmp_path / "slow").read_metrics()) == 2
