@@ -13,6 +13,7 @@ Groups:
             paper's Figure 1 setting), mappo-l, happo, ippo on manyagent_ant_2x3, 3x2, 6x1
 - velocity: mappo-l on ant_2x4_velocity (SafePO's published setting)
 - profiles: mappo-l on manyagent_ant_6x1 with the paper profile next to the default one
+- wireless: Scal-MAPPO-L with κ = 0, 1, 2 and MAPPO-L on wireless_5x5 (25 users)
 
 Every run has 16 copies and its profile's rollout length (default 250, paper 1000). ``--transport
 inproc`` runs the learning without the cluster: the numbers are the same bit for bit
@@ -48,7 +49,7 @@ FINAL_FRACTION = 0.1
 PRESET_KAPPA = {"manyagent_ant_2x3": 1, "manyagent_ant_3x2": 2, "manyagent_ant_6x1": 3}
 RESULTS = Path("docs/results.md")  # the analysis (by hand), next to the generated tables
 TABLES = Path("docs/results/tables.md")
-GROUPS = ("kappa", "presets", "velocity", "profiles")
+GROUPS = ("kappa", "presets", "velocity", "profiles", "wireless")
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,11 @@ def experiments(seeds: list[int], only: list[str]) -> list[Experiment]:
                 ]
         if "velocity" in only:
             out.append(Experiment("velocity", "ant_2x4_velocity", "mappo-l", None, seed))
+        if "wireless" in only:
+            out += [
+                Experiment("wireless", "wireless_5x5", "scal-mappo-l", k, seed) for k in (0, 1, 2)
+            ]
+            out.append(Experiment("wireless", "wireless_5x5", "mappo-l", None, seed))
         if "profiles" in only:
             out += [
                 Experiment("profiles", "manyagent_ant_6x1", "mappo-l", None, seed, profile)
