@@ -28,6 +28,10 @@ PULL_CAPACITY = 1 << 16
 PULL_PAUSE_S = (2e-5, 1e-3)  # polling back-off of ``take``: first and longest pause
 
 
+MAX_PENDING_HANDSHAKES = 1000
+HANDSHAKE_TIMEOUT_MS = 60_000
+
+
 def make_config(
     mode: str,
     endpoint: str | None,
@@ -48,6 +52,10 @@ def make_config(
     conf.insert_json5("scouting/multicast/enabled", "false")
     if mode == "router":
         conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        # hundreds of agents connect at once (Zenoh's defaults: 100 pending handshakes,
+        # 10 s each), on machines whose cores the learners are busy with
+        conf.insert_json5("transport/unicast/accept_pending", str(MAX_PENDING_HANDSHAKES))
+        conf.insert_json5("transport/unicast/accept_timeout", str(HANDSHAKE_TIMEOUT_MS))
         if admin:
             conf.insert_json5(
                 "adminspace", '{"enabled": true, "permissions": {"read": true, "write": false}}'

@@ -22,6 +22,7 @@ from deploy.security import load_fragment
 from simulator.tasks import make_task
 
 CONFIG_FETCH_TIMEOUT_S = 60.0
+_CONNECTING = threading.Lock()
 
 
 def _terminate(signum, frame):  # turn SIGTERM into a normal exit so sessions close
@@ -98,15 +99,17 @@ def _serve(args: argparse.Namespace, agent: int | None) -> int:
         elif not connect:
             raise ValueError("give --connect tcp/HOST:PORT (or a --zenoh-config file)")
         ring = Keyring.load(keyring, who) if keyring else None
-        with Bus(
-            keys,
-            "client",
-            connect,
-            sender=who,
-            extra=extra,
-            config_file=args.zenoh_config,
-            keyring=ring,
-        ) as bus:
+        with _CONNECTING:  # the agents of a host shake hands with the router one by one
+            bus = Bus(
+                keys,
+                "client",
+                connect,
+                sender=who,
+                extra=extra,
+                config_file=args.zenoh_config,
+                keyring=ring,
+            )
+        with bus:
             cfg = config_from_toml(
                 bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
                 where=f"config of run {args.run}",
