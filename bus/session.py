@@ -30,6 +30,8 @@ PULL_PAUSE_S = (2e-5, 1e-3)  # polling back-off of ``take``: first and longest p
 
 MAX_PENDING_HANDSHAKES = 1000
 HANDSHAKE_TIMEOUT_MS = 60_000
+# a client keeps trying this long: hundreds of processes start at once on a loaded machine
+CONNECT_TIMEOUT_MS = 120_000
 
 
 def make_config(
@@ -62,7 +64,7 @@ def make_config(
             )
     else:
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        conf.insert_json5("connect/timeout_ms", "30000")
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
     for path, value in (extra or {}).items():
         try:
             conf.insert_json5(path, json.dumps(value))
