@@ -128,7 +128,7 @@ def _serve(args: argparse.Namespace, agent: int | None) -> int:
             if agent is None:
                 from simulator.process import run_simulator
 
-                run_simulator(bus, cfg, cfg.startup_timeout_s, save_dir, position)
+                run_simulator(bus, cfg, topology, cfg.startup_timeout_s, save_dir, position)
             else:
                 _node(bus, cfg, topology, agent, save_dir, position)
     except (TimeoutError, ConnectionError, ValueError) as err:

@@ -30,9 +30,15 @@ class MissingActionError(Stall):
 
 
 def run_simulator(
-    bus: Bus, cfg, wait_start: float, save_dir: Path | None = None, position: Position = START
+    bus: Bus,
+    cfg,
+    topology,
+    wait_start: float,
+    save_dir: Path | None = None,
+    position: Position = START,
 ) -> None:
-    """``cfg`` is a coordinator RunConfig (duck-typed: this room does not import it). Runs
+    """``cfg`` is a coordinator RunConfig (duck-typed: this room does not import it) and
+    ``topology`` its simulator.catalog.Topology (who learns from which rewards). Runs
     from ``position`` to the end; on a rewind, reloads the envs of the iteration it names
     and runs again from there."""
     groups = _groups(cfg)
@@ -56,7 +62,7 @@ def run_simulator(
 
         def run() -> None:
             _wait_ctl(bus, "start", wait_start)
-            _simulate(bus, cfg, envs, position.iteration, store)
+            _simulate(bus, cfg, topology, envs, position.iteration, store)
             _wait_ctl(bus, "stop", cfg.train_timeout_s)
 
         return run
@@ -68,11 +74,10 @@ def _groups(cfg) -> list:
     return make_groups(cfg.task, cfg.num_envs, cfg.env_groups, cfg.cost_mode, cfg.episode_length)
 
 
-def _simulate(bus: Bus, cfg, groups: list, first: int, store: IterationStore) -> None:
+def _simulate(bus: Bus, cfg, topology, groups: list, first: int, store: IterationStore) -> None:
     """The rollouts of iterations first + 1 .. the last, in lock-step with the nodes."""
     n, T = groups[0].n_agents, cfg.rollout_length
     total = cfg.iterations * T
-    topology = cfg.topology()
     actions = _ActionInbox(bus, n)
     for g, env in enumerate(groups):
         states = env.reset(cfg.seed) if first == 0 else env.states()
