@@ -109,6 +109,7 @@ class LagrangeMultiplier:
       normalised by the limit: I ← clip(I + e, 0, λ_max/K_i) (no windup either way),
       λ = clip(K_p e + K_i I + K_d max(0, e − e_prev), 0, λ_max).
 
+    Every rule takes d as the tightened limit d·(1 − ``margin``).
     The adaptive rules ("adam", "pid") pair with the advantage (A − λA_c)/(1 + λ)."""
 
     rule: str = "mappo-l"
@@ -120,6 +121,7 @@ class LagrangeMultiplier:
     kd: float = 0.01
     max_value: float = 100.0
     beta2: float = 0.999
+    margin: float = 0.0
     integral: float = 0.0
     prev_error: float = 0.0
     adam_m: float = 0.0
@@ -139,6 +141,7 @@ class LagrangeMultiplier:
             kd=cfg.kd,
             max_value=cfg.max,
             beta2=cfg.beta2,
+            margin=cfg.margin,
         )
 
     @property
@@ -146,11 +149,13 @@ class LagrangeMultiplier:
         return self.rule != "mappo-l"
 
     def minibatch_step(self, episode_cost: float, limit: float, ratio_cost_adv: float) -> None:
+        limit *= 1 - self.margin
         if self.rule == "mappo-l":
             step = (1 - self.gamma) * (episode_cost - limit) + ratio_cost_adv
             self.value = max(0.0, self.value + self.lr * step)
 
     def iteration_step(self, episode_cost: float, limit: float) -> None:
+        limit *= 1 - self.margin
         if self.rule == "pid":
             self._pid_step((episode_cost - limit) / max(limit, 1.0))
         elif self.rule == "adam":

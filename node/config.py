@@ -37,6 +37,9 @@ class LagrangeConfig:
     # adam: the decay of its second moment. 0.999 (torch's, SafePO's) remembers ~1000
     # iterations, so the large errors of a run's start keep damping its late steps
     beta2: float = 0.999
+    # every rule moves λ against d·(1 − margin), a tightened limit: an integral rule holds
+    # J_c near its target only on average, so a target at d leaves every other window over d
+    margin: float = 0.0
     # J_c: "episodes", the mean cost of the episodes that ended in the rollout (MAPPO-L);
     # "rate", the mean per-step cost times the episode length, so ending early does not help;
     # "window", that rate over the last episode length of steps (several short rollouts), so
@@ -58,6 +61,11 @@ class LagrangeConfig:
                 raise ValueError(f"learner.lagrange.{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.beta2 < 1:
             raise ValueError(f"learner.lagrange.beta2 must lie in [0, 1), got {self.beta2}")
+        if not 0 <= self.margin < 1:
+            raise ValueError(
+                f"learner.lagrange.margin must lie in [0, 1) (λ targets d·(1 − margin)), "
+                f"got {self.margin}"
+            )
 
 
 @dataclass

@@ -131,3 +131,14 @@ def test_a_short_second_moment_lets_late_errors_move_lambda_at_full_step():
         moved[beta2] = (lag.value - before) / 100
     assert moved[0.9] > 0.7 * 0.035
     assert moved[0.999] < 0.2 * 0.035
+
+
+def test_lambda_moves_against_the_tightened_limit():
+    """With margin 0.5 and d = 25, λ targets 12.5: a J_c of 20 raises λ, 10 lowers it."""
+    for cost, rises in ((20.0, True), (10.0, False)):
+        for rule in ("adam", "pid", "mappo-l"):
+            lag = LagrangeMultiplier(rule=rule, value=1.0, lr=0.035, margin=0.5, kp=0.0, ki=1.0)
+            lag.integral = 1.0
+            lag.iteration_step(episode_cost=cost, limit=25.0)
+            lag.minibatch_step(episode_cost=cost, limit=25.0, ratio_cost_adv=0.0)
+            assert (lag.value > 1.0) == rises, (rule, cost, lag.value)
