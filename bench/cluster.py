@@ -1,5 +1,5 @@
 """Speed, traffic and memory of the Zenoh cluster against the in-process trainer and the
-physics limit, side by side in one run (same task, B, paper PPO settings).
+physics limit, side by side in one run (same task, B and rollout length, default profile).
 
     python -m bench.cluster [--tasks manyagent_ant_6x1 ...] [--envs 16] [--rollout 1000]
                             [--iterations 3] [--json out.json]
@@ -8,8 +8,10 @@ Per task: physics-only env-steps/s (``mj_step`` on B copies, one core); in-proce
 distributed rollout and end-to-end env-steps/s; the distributed per-step round trip
 (simulator publishes a group's states -> holds all its actions) p50/p99 and the time the
 simulator sat waiting; messages and bytes received per agent per step (the worst node and
-the mean); codec framing over the array payload; peak RSS per process. The first
-iteration of each run warms up and is left out.
+the mean); codec framing over the array payload; peak RSS and CPU seconds per iteration
+per process, and the part of that CPU spent in Zenoh's own threads. Each run has a fresh
+interpreter, so the coordinator's numbers are its own. The first iteration of each run
+warms up and is left out.
 """
 
 from __future__ import annotations
@@ -33,13 +35,31 @@ from coordinator.runners import start_run
 from coordinator.traffic import traffic_report
 from simulator.catalog import task_info
 
-TARGETS = {
+TARGETS = {  # issue #20's
     "zenoh_rollout_over_physics": 0.85,
-    "zenoh_end_to_end_over_inproc": 0.8,
-    "zenoh_end_to_end_env_steps_per_s": 1000,
+    "zenoh_end_to_end_over_physics": 0.6,
+    "zenoh_end_to_end_over_inproc": 0.95,
+    "coordinator_cpu_over_sim": 0.25,
     "peak_rss_mb_per_node": 350,
+    "peak_rss_mb_coordinator": 300,
     "framing_overhead": 0.10,
 }
+
+
+def run_speed_alone(
+    transport: str, task: str, envs: int, rollout: int, iterations: int, groups: int = 1
+) -> dict:
+    """``run_speed`` in a fresh interpreter: the run's coordinator is then a process of its
+    own, whose CPU time and peak RSS hold nothing of the runs before it."""
+    spec = json.dumps([transport, task, envs, rollout, iterations, groups])
+    child = subprocess.run(
+        [sys.executable, "-m", "bench.cluster", "--child", spec],
+        capture_output=True,
+        text=True,
+    )
+    if child.returncode != 0:
+        raise RuntimeError(f"bench.cluster child {spec} failed:\n{child.stderr[-4000:]}")
+    return json.loads(child.stdout.splitlines()[-1])
 
 
 def run_speed(
@@ -88,20 +108,18 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     framing = rep["framing"]
     wire = sum(f["bytes"] for f in framing.values())
     arrays = sum(f["array_bytes"] for f in framing.values())
-    cpu = json.loads((run_dir / RESOURCES_FILE).read_text())["cpu_s"]
-    n_iter = json.loads((run_dir / RESOURCES_FILE).read_text())["iteration"]
+    resources = json.loads((run_dir / RESOURCES_FILE).read_text())
+    cpu, zenoh_cpu, n_iter = resources["cpu_s"], resources["cpu_zenoh_s"], resources["iteration"]
     return {
         # the simulator's time in mj_step over the rollout's wall time: how close the
         # rollout came to the physics limit at the CPU speed of that very moment
         "sim_physics_share": round(
             sum(r["sim_physics_s"] for r in rows) / sum(r["rollout_s"] for r in rows), 3
         ),
-        "cpu_s_per_iteration": {
-            "sim": round(cpu["sim"] / n_iter, 1),
-            "nodes": round(sum(v for k, v in cpu.items() if k.startswith("node_")) / n_iter, 1),
-            # the bench's own process: includes the in-process runs made before this one
-            "coordinator": round(cpu["coordinator"] / n_iter, 1),
-        },
+        "cpu_s_per_iteration": _per_role(cpu, n_iter),
+        # of which in Zenoh's own threads (routing in the coordinator, links everywhere)
+        "zenoh_cpu_s_per_iteration": _per_role(zenoh_cpu, n_iter),
+        "coordinator_cpu_over_sim": round(cpu["coordinator"] / cpu["sim"], 3),
         "step_rtt_p50_ms": round(float(np.mean([r["step_rtt_p50_ms"] for r in rows])), 2),
         "step_rtt_p99_ms": round(float(np.mean([r["step_rtt_p99_ms"] for r in rows])), 2),
         "sim_wait_s_per_iteration": round(float(np.mean([r["sim_wait_s"] for r in rows])), 2),
@@ -124,11 +142,20 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     }
 
 
+def _per_role(seconds: dict, n_iter: int) -> dict:
+    nodes = sum(v for k, v in seconds.items() if k.startswith("node_"))
+    return {
+        "sim": round(seconds["sim"] / n_iter, 2),
+        "nodes": round(nodes / n_iter, 2),
+        "coordinator": round(seconds["coordinator"] / n_iter, 2),
+    }
+
+
 def bench(task: str, envs: int, rollout: int, iterations: int, groups: list[int]) -> dict:
     physics = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
     with busy_sibling():
         contended = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
-    inproc = run_speed("inproc", task, envs, rollout, iterations)
+    inproc = run_speed_alone("inproc", task, envs, rollout, iterations)
     out = {
         "task": task,
         "physics_only_env_steps_per_s": physics,
@@ -136,11 +163,14 @@ def bench(task: str, envs: int, rollout: int, iterations: int, groups: list[int]
         "inproc": inproc,
     }
     for g in groups:
-        zenoh = run_speed("zenoh", task, envs, rollout, iterations, g)
+        zenoh = run_speed_alone("zenoh", task, envs, rollout, iterations, g)
         out[f"zenoh_g{g}"] = zenoh
         out[f"ratios_g{g}"] = {
             "inproc_rollout_over_physics": round(inproc["rollout_env_steps_per_s"] / physics, 3),
             "zenoh_rollout_over_physics": round(zenoh["rollout_env_steps_per_s"] / physics, 3),
+            "zenoh_end_to_end_over_physics": round(
+                zenoh["end_to_end_env_steps_per_s"] / physics, 3
+            ),
             "zenoh_end_to_end_over_inproc": round(
                 zenoh["end_to_end_env_steps_per_s"] / inproc["end_to_end_env_steps_per_s"], 3
             ),
@@ -194,7 +224,11 @@ def main() -> None:
         "--groups", type=int, nargs="+", default=[1, 2], help="env groups of the first task"
     )
     parser.add_argument("--json")
+    parser.add_argument("--child", help=argparse.SUPPRESS)  # one run_speed, as JSON args
     args = parser.parse_args()
+    if args.child:
+        print(json.dumps(run_speed(*json.loads(args.child))))
+        return
     results = []
     for k, task in enumerate(args.tasks):
         groups = args.groups if k == 0 else [1]

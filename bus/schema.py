@@ -121,6 +121,7 @@ _FIELDS: dict[str, dict[str, tuple[str | tuple[str, ...], int] | str]] = {
         "zid": "str",
         "peak_rss_mb": "number",
         "cpu_s": "number",
+        "cpu_zenoh_s": "number",
         "refused": "map",
         "epoch": "int",
         "ready": "bool",

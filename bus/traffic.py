@@ -3,6 +3,8 @@ counters per direction, key kind and peer (the PyPI wheel exposes none), and pea
 
 from __future__ import annotations
 
+import os
+import re
 import resource
 import threading
 from collections import defaultdict
@@ -44,3 +46,30 @@ def cpu_seconds() -> float:
     """CPU time (user + system) this process has used so far."""
     use = resource.getrusage(resource.RUSAGE_SELF)
     return round(use.ru_utime + use.ru_stime, 3)
+
+
+# the worker threads of Zenoh's runtime (zenoh-runtime names them by pool)
+_ZENOH_THREAD = re.compile(r"(app|acc|tx|rx|net)-\d+")
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def zenoh_cpu_seconds() -> float:
+    """CPU time this process's Zenoh threads (routing, links, callbacks' dispatch) have
+    used so far: the bus's share of ``cpu_seconds``. 0 where /proc is missing."""
+    total = 0
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return 0.0
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            if not _ZENOH_THREAD.fullmatch(name):
+                continue
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # the thread ended meanwhile
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of stat)
+    return round(total / _CLOCK_TICKS, 3)

@@ -67,13 +67,7 @@ PROFILES: dict[str, dict] = {
         "actor_lr": 5e-4,
         "minibatches": 4,
         "std_y_coef": 0.3,
-        "lagrange": {
-            "rule": "adam",
-            "lr": 0.035,
-            "episode_cost": "window",
-            "beta2": 0.9,
-            "margin": 0.5,
-        },
+        "lagrange": {"rule": "adam", "lr": 0.035, "episode_cost": "window"},
     },
 }
 

@@ -13,7 +13,7 @@ from bus.integrity import Keyring, new_secret
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, ProcessId, run_id_from
 from bus.schema import NODE_REPORT_FIELDS, SIM_REPORT_FIELDS, report_check, token_check
 from bus.session import Bus, endpoint_of
-from bus.traffic import cpu_seconds, peak_rss_mb
+from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.ledger import COLUMNS as TRAFFIC_COLUMNS
@@ -311,6 +311,7 @@ class ZenohRunner(BaseRunner):
         self.ledger.record(SIMULATOR, report["traffic"])
         self._peak_rss = {SIMULATOR: report.get("peak_rss_mb")}
         self._cpu = {SIMULATOR: report.get("cpu_s")}
+        self._cpu_zenoh = {SIMULATOR: report.get("cpu_zenoh_s")}
         self._refused = {SIMULATOR: report.get("refused", {})}
         return {**episode_stats(report["returns"], report["costs"]), **report.get("timing", {})}
 
@@ -340,13 +341,20 @@ class ZenohRunner(BaseRunner):
             self.ledger.record(node.name, report["traffic"])
             self._peak_rss[node.name] = report.get("peak_rss_mb")
             self._cpu[node.name] = report.get("cpu_s")
+            self._cpu_zenoh[node.name] = report.get("cpu_zenoh_s")
             self._refused[node.name] = report.get("refused", {})
         self.ledger.record(COORDINATOR, self.bus.traffic.snapshot())
         self._peak_rss[COORDINATOR] = peak_rss_mb()
         self._cpu[COORDINATOR] = cpu_seconds()
+        self._cpu_zenoh[COORDINATOR] = zenoh_cpu_seconds()
         self._refused[COORDINATOR] = dict(self.bus.guard.refused)
         self.run_dir.append_traffic(TRAFFIC_COLUMNS, self.ledger.close_iteration(k))
-        resources = {"peak_rss_mb": self._peak_rss, "cpu_s": self._cpu, "refused": self._refused}
+        resources = {
+            "peak_rss_mb": self._peak_rss,
+            "cpu_s": self._cpu,
+            "cpu_zenoh_s": self._cpu_zenoh,
+            "refused": self._refused,
+        }
         self.run_dir.write_json(RESOURCES_FILE, {"iteration": k, **resources})
         if k == 1:
             self._write_subscriptions()

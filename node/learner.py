@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from node import optim
 from node.actors import make_actor, mlp
 from node.algo import LagrangeMultiplier, RunningNorm, gae
 from node.config import LearnerConfig
@@ -111,16 +112,9 @@ class Learner:
             self.actor = make_actor(action_space, obs_dim, cfg)
             self.critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
             self.cost_critic = mlp(obs_dim, cfg.hidden, 1, head_gain=1.0)
-        # fused Adam: one kernel per step instead of a dozen ops per parameter
-        self.actor_opt = torch.optim.Adam(
-            self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5, fused=True
-        )
-        self.critic_opt = torch.optim.Adam(
-            self.critic.parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
-        )
-        self.cost_critic_opt = torch.optim.Adam(
-            self.cost_critic.parameters(), lr=cfg.critic_lr, eps=1e-5, fused=True
-        )
+        self.actor_opt = optim.adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = optim.adam(self.critic.parameters(), cfg.critic_lr)
+        self.cost_critic_opt = optim.adam(self.cost_critic.parameters(), cfg.critic_lr)
         self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
         self.lagrange = LagrangeMultiplier.of(cfg.lagrange, cfg.gamma)
         self.update_rule = make_update_rule(cfg)
@@ -271,7 +265,7 @@ class Learner:
                 opt.zero_grad()
                 (self.cfg.value_coef * loss).backward()
                 nn.utils.clip_grad_norm_(net.parameters(), self.cfg.max_grad_norm, foreach=True)
-                opt.step()
+                optim.step(opt)
                 losses.append(loss.detach())
             self._critic_losses.append(torch.stack(losses))
             yield

@@ -25,7 +25,7 @@ from bus.control import START, IterationStore, Position, Stall, rewind_from, run
 from bus.keys import COORDINATOR, SIMULATOR
 from bus.schema import columns_problem, group_problem, token_check
 from bus.session import Bus
-from bus.traffic import cpu_seconds, peak_rss_mb
+from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from node.algo import compound_factor
 from node.learner import Learner, make_learner
 from simulator.env import group_slices
@@ -182,6 +182,7 @@ class _Node:
                 "zid": self.bus.zid,
                 "peak_rss_mb": peak_rss_mb(),
                 "cpu_s": cpu_seconds(),
+                "cpu_zenoh_s": zenoh_cpu_seconds(),
                 "traffic": self.bus.traffic.snapshot(),
                 "refused": dict(self.bus.guard.refused),
             },

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from node import optim
 from node.algo import LagrangeMultiplier, clipped_surrogate, normalize_advantages
 from node.config import LearnerConfig
 
@@ -115,7 +116,7 @@ class PPOClip:
             optimiser.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
-            optimiser.step()
+            optim.step(optimiser)
             self.after_minibatch(batch, ratio, adv_c[idx], lagrange)
             kl = (batch.logp[idx] - logp.detach()).mean()
             stats.append(torch.stack([loss.detach(), entropy.detach(), kl]))

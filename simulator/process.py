@@ -19,7 +19,7 @@ from bus.control import START, IterationStore, Position, Stall, rewind_from, run
 from bus.keys import SIMULATOR
 from bus.schema import columns_problem, group_problem
 from bus.session import Bus
-from bus.traffic import cpu_seconds, peak_rss_mb
+from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from simulator.env import make_groups
 
 SIM_STATE = "sim"  # per-iteration env state files: sim.it<k>.pkl
@@ -117,6 +117,7 @@ def _simulate(bus: Bus, cfg, topology, groups: list, first: int, store: Iteratio
                     },
                     "peak_rss_mb": peak_rss_mb(),
                     "cpu_s": cpu_seconds(),
+                    "cpu_zenoh_s": zenoh_cpu_seconds(),
                     "traffic": bus.traffic.snapshot(),
                     "refused": dict(bus.guard.refused),
                 },

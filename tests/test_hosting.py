@@ -4,6 +4,8 @@ killed host process is restarted with all its agents, and a secure run gives eac
 own credentials."""
 
 import json
+import time
+from pathlib import Path
 
 import pytest
 
@@ -35,6 +37,7 @@ def test_agents_are_grouped_and_named_once():
 
 
 def test_a_killed_host_of_three_agents_is_restarted_and_the_run_is_unchanged(tmp_path, reference):
+    started = time.time()
     run = start_run(cfg("zenoh", **OVER, steps=960, agents_per_process=3), tmp_path / "hosted")
     killed: list[int] = []
     thread = kill_during_second_rollout(run, "nodes_0-2", killed)
@@ -47,6 +50,12 @@ def test_a_killed_host_of_three_agents_is_restarted_and_the_run_is_unchanged(tmp
     assert sorted(resources["peak_rss_mb"]) == sorted(
         ["coordinator", "sim"] + [f"node_{i}" for i in range(6)]
     )
+    for process, total in resources["cpu_s"].items():  # Zenoh's threads: a part of each
+        assert 0 <= resources["cpu_zenoh_s"][process] < total, process
+    assert resources["cpu_zenoh_s"]["coordinator"] > 0  # the router
+    # no shared-memory pools (bus/session.py), so a killed process leaves none behind
+    pools = [p for p in Path("/dev/shm").glob("*.zenoh") if p.stat().st_mtime >= started]
+    assert not pools
 
 
 def test_a_secure_run_gives_each_hosted_agent_its_own_credentials(tmp_path, reference):

@@ -1,10 +1,15 @@
 """One agent's Learner on a synthetic rollout: acting, recording, J_c, and a critic update
 whose numbers do not depend on when it runs."""
 
+import copy
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
 
+from node import optim
 from node.config import LagrangeConfig, LearnerConfig
 from node.learner import Learner
 
@@ -169,3 +174,52 @@ def test_a_discrete_learner_acts_with_integers_and_updates():
             torch.from_numpy(learner.buffer.data.obs[0]), torch.from_numpy(a)
         )
     np.testing.assert_allclose(lp, lp2.numpy(), rtol=1e-6)
+
+
+def test_adam_step_past_the_compile_guards_is_torchs_step_bit_for_bit():
+    torch.manual_seed(0)
+    nets = [torch.nn.Sequential(torch.nn.Linear(5, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))]
+    nets.append(copy.deepcopy(nets[0]))
+    opts = [optim.adam(net.parameters(), 1e-2) for net in nets]
+    x = torch.randn(32, 5)
+    for _ in range(20):
+        for net, opt, stepper in zip(nets, opts, (optim.step, torch.optim.Adam.step)):
+            opt.zero_grad()
+            net(x).pow(2).mean().backward()
+            stepper(opt)
+    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+        assert torch.equal(a, b)
+
+
+def test_a_learner_never_imports_the_compiler_stack():
+    """A whole iteration and a checkpoint round trip leave torch._dynamo (and sympy)
+    unimported: ~70 MB of a node's memory (docs/benchmarks.md, "Memory")."""
+    script = """
+import io, sys
+import numpy as np, torch
+from coordinator.config import load_config
+from node.learner import make_learner
+cfg = load_config(None, {"task": "manyagent_ant_2x3", "num_envs": 2, "rollout_length": 8,
+                         "transport": "inproc"})
+learner = make_learner(cfg, cfg.topology(), 0)
+rng = np.random.default_rng(0)
+for _ in range(8):
+    obs = rng.normal(size=(2, learner.obs_dim)).astype(np.float32)
+    action, logp = learner.act(obs)
+    z = np.zeros(2)
+    learner.record(obs, action, logp, z, z, z > 0, z > 0, obs)
+learner.prepare(obs)
+learner.update_actor(None)
+learner.start_critics()
+learner.finish_critics()
+learner.finish_iteration()
+buf = io.BytesIO()
+torch.save(learner.state_dict(), buf)
+buf.seek(0)
+learner.load_state_dict(torch.load(buf, weights_only=False))
+print(sorted(m for m in ("torch._dynamo", "sympy") if m in sys.modules))
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip().splitlines()[-1] == "[]"
