@@ -31,19 +31,29 @@ class AgentGraph:
 
     @cached_property
     def hops(self) -> np.ndarray:
-        """All-pairs hop distance; -1 where unreachable."""
+        """All-pairs hop distance; -1 where unreachable. A breadth-first search from every
+        agent at once, one array step per hop: a per-agent search in Python took seconds at
+        400 agents, in every agent of a process."""
         n = self.n_agents
+        width = max(1, int(self.adjacency.sum(1).max(initial=0)))
+        neighbours = np.full((n, width), n)  # column n: never on a frontier (padding)
+        for u in range(n):
+            row = np.flatnonzero(self.adjacency[u])
+            neighbours[u, : len(row)] = row
         dist = np.full((n, n), -1, dtype=np.int64)
-        for src in range(n):
-            dist[src, src] = 0
-            queue = deque([src])
-            while queue:
-                u = queue.popleft()
-                for v in np.flatnonzero(self.adjacency[u]):
-                    if dist[src, v] < 0:
-                        dist[src, v] = dist[src, u] + 1
-                        queue.append(v)
-        return dist
+        np.fill_diagonal(dist, 0)
+        frontier = np.zeros((n, n + 1), dtype=bool)  # [source, agent] reached at this hop
+        frontier[:, :n] = np.eye(n, dtype=bool)
+        seen = frontier[:, :n].copy()
+        hop = 0
+        while True:
+            new = frontier[:, neighbours].any(axis=2) & ~seen
+            if not new.any():
+                return dist
+            hop += 1
+            dist[new] = hop
+            seen |= new
+            frontier[:, :n] = new
 
     @property
     def diameter(self) -> int:

@@ -4,9 +4,10 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-from simulator.graph import make_graph
+from simulator.graph import AgentGraph, chain_graph, make_graph
 from simulator.tasks import make_task
 
 
@@ -86,3 +87,27 @@ def test_cli_graph_json():
     report = json.loads(out.stdout)
     assert report["diameter"] == 5 and report["neighbourhoods"]["0"] == [0, 1]
     assert report["neighbourhoods"]["3"] == [2, 3, 4]
+
+
+def _hops_by_search(adjacency: np.ndarray) -> np.ndarray:
+    n = len(adjacency)
+    dist = np.full((n, n), -1, dtype=np.int64)
+    for src in range(n):
+        dist[src, src], queue = 0, [src]
+        for u in queue:
+            for v in np.flatnonzero(adjacency[u]):
+                if dist[src, v] < 0:
+                    dist[src, v] = dist[src, u] + 1
+                    queue.append(v)
+    return dist
+
+
+def test_hop_distances_match_a_search_from_each_agent_on_random_graphs():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 7, 40):
+        for density in (0.0, 0.05, 0.3, 1.0):  # disconnected, sparse, dense, complete
+            adjacency = rng.random((n, n)) < density
+            adjacency = adjacency | adjacency.T
+            np.fill_diagonal(adjacency, False)
+            assert (AgentGraph(adjacency).hops == _hops_by_search(adjacency)).all(), (n, density)
+    assert chain_graph(400).diameter == 399
