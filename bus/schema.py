@@ -294,6 +294,7 @@ def report_check(fields: tuple[str, ...]):
 
 HEADER_ROOM = 128
 REPORT_LIMIT = 1 << 20  # reports carry traffic rows and statistics, not task-shaped arrays
+FLOAT_BYTES = 9  # a float in msgpack
 
 
 def size_limits(
@@ -328,6 +329,9 @@ def size_limits(
     }
     for who in [*range(n), "coordinator"]:
         limits[keys.token(who)] = len(encode(token)) + room
-    for who in [*range(n), "sim"]:
+    for who in range(n):
         limits[keys.report(who)] = REPORT_LIMIT
+    # the simulator's also lists the return of every episode that ended and each agent's
+    # cost of it: at most one episode per sample, so 400 agents outgrow a fixed limit
+    limits[keys.report("sim")] = REPORT_LIMIT + FLOAT_BYTES * (n + 1) * samples
     return limits

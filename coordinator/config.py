@@ -59,15 +59,17 @@ PRESETS: dict[str, Preset] = {
 # MAPPO-L (the defaults: 16 x 1000-step rollouts, actor lr 9e-5, 40 minibatches, σ₀ 0.366,
 # λ moving by α_λ = 1e-7, so that the cost acts as a fixed penalty). "default" is what the
 # sweep in docs/results.md chose: a smaller σ₀ (std_y_coef 0.3: 0.22), a larger actor lr
-# with 4 minibatches, 250-step rollouts, and a Lagrangian that enforces the limit.
+# with minibatches of 1000 samples, and a Lagrangian that enforces the limit. Its rollouts
+# were 250 steps until the 2e6-step runs showed 1000 (the paper's, one episode) holding
+# the limit where 250 did not; λ's step is 4× larger, per 4× longer iteration.
 PROFILES: dict[str, dict] = {
     "paper": {},
     "default": {
-        "rollout_length": 250,
+        "rollout_length": 1000,
         "actor_lr": 5e-4,
-        "minibatches": 4,
+        "minibatches": 16,
         "std_y_coef": 0.3,
-        "lagrange": {"rule": "adam", "lr": 0.035, "episode_cost": "window"},
+        "lagrange": {"rule": "adam", "lr": 0.14, "episode_cost": "window"},
     },
 }
 

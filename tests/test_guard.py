@@ -10,6 +10,7 @@ from bus.guard import Guard
 from bus.integrity import Keyring
 from bus.keys import KeySpace
 from bus.schema import Header, wrap
+from coordinator.config import load_config
 
 KEYS = KeySpace("guarded")
 KEY = KEYS.action(2)
@@ -159,3 +160,27 @@ def test_a_keyring_file_must_be_the_processs_own(tmp_path):
     path.write_text("{not json")
     with pytest.raises(ValueError, match="cannot read the keyring file"):
         Keyring.load(path, "node/1")
+
+
+def test_the_simulators_largest_report_fits_its_limit_at_400_agents():
+    """Every sample ending an episode (the most there can be): a return per episode and
+    each agent's cost of it. At 400 agents that is over the 1 MB of the other reports."""
+    over = {"task": "wireless_20x20", "rollout_length": 24, "num_envs": 16, "steps": 384}
+    cfg = load_config(None, over)
+    topology = cfg.topology()
+    keys = KeySpace("big")
+    n, samples = topology.task.n_agents, cfg.steps_per_iteration
+    report = {
+        "iteration": 2**40,
+        "returns": [1e300] * samples,
+        "costs": [[1e300] * samples for _ in range(n)],
+        "traffic": [["in", "action", str(i), 2**40, 2**40, 0] for i in range(n)]
+        + [["out", "state", str(i), 2**40, 2**40, 2**40] for i in range(n)],
+    }
+    payload = Keyring.plain("sim/0", RUN_KEY).seal(
+        keys.report("sim"), encode(wrap(Header(keys.tag, "sim/0", 0, 0), "report", report))
+    )
+    limit = cfg.message_limits(keys, topology)[keys.report("sim")]
+    assert 1 << 20 < len(payload) <= limit
+    guard = Guard(keys, 0, Keyring.plain("coordinator/0", RUN_KEY), {keys.report("sim"): limit})
+    assert guard.admit("report", "sim", keys.report("sim"), payload) is not None
