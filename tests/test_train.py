@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from coordinator.config import ConfigError, config_from_toml, load_config
+from coordinator.config import PROFILES, ConfigError, config_from_toml, load_config
 from coordinator.rundir import TIMING_COLUMNS, RunDir
 from coordinator.runners import resume_run, start_run
 
@@ -292,7 +292,7 @@ def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path):
     assert resumed.cfg.endpoint == "tcp/127.0.0.1:7999" and resumed.cfg.steps == 1600
 
 
-def test_profiles_set_the_learner_beneath_file_and_flags():
+def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch):
     default, paper = small(), small(profile="paper")
     assert default.profile == "default" and default.learner.lagrange.rule == "adam"
     assert default.learner.lagrange.episode_cost == "window"
@@ -302,9 +302,12 @@ def test_profiles_set_the_learner_beneath_file_and_flags():
     assert small(**{"learner.lagrange.rule": "pid"}).learner.lagrange.rule == "pid"
     # a profile sets run settings too, beneath what is given
     bare = {"transport": "inproc", "task": "halfcheetah_2x3"}
-    assert load_config(None, bare).rollout_length == 250
-    assert load_config(None, {**bare, "profile": "paper"}).rollout_length == 1000
-    assert small().rollout_length == 200  # given: the profile's stays beneath
+    minibatches = [load_config(None, {**bare, "profile": p}).learner.minibatches for p in PROFILES]
+    assert minibatches == [40, 16]  # paper, default
+    assert load_config(None, bare).rollout_length == 1000  # the default profile's
+    monkeypatch.setitem(PROFILES, "short", {"rollout_length": 250})
+    assert load_config(None, {**bare, "profile": "short"}).rollout_length == 250
+    assert small(profile="short").rollout_length == 200  # given: the profile's stays beneath
     assert config_from_toml(default.to_toml()) == default
     assert config_from_toml(paper.to_toml()) == paper
     # a run directory from before profiles (flat Lagrangian names) ran the paper's settings
