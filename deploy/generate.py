@@ -98,6 +98,12 @@ def read_hosts(path: str | Path) -> Placement:
     return place
 
 
+# as bus/session.py's own configs: Zenoh's shared-memory pools cost 16 MB per peer in
+# every process and carried only the update tokens (docs/benchmarks.md); a deployment that
+# co-locates processes may turn it back on here
+NO_SHARED_MEMORY = {"shared_memory": {"enabled": False}}
+
+
 def generate(place: Placement, out: str | Path, hoods: list[tuple[int, ...]]) -> list[Path]:
     """Write everything under ``out``; returns the files written."""
     out = Path(out)
@@ -112,6 +118,7 @@ def generate(place: Placement, out: str | Path, hoods: list[tuple[int, ...]]) ->
             "mode": "router",
             "listen": {"endpoints": [f"{place.scheme}/{listen}:{place.port}"]},
             "scouting": {"multicast": {"enabled": False}},
+            "transport": NO_SHARED_MEMORY,
         }
         written.append(_write(out / variant / "router.json5", _nest(router, router_extra)))
         for name in names:
@@ -122,6 +129,7 @@ def generate(place: Placement, out: str | Path, hoods: list[tuple[int, ...]]) ->
                     "timeout_ms": 30000,
                 },
                 "scouting": {"multicast": {"enabled": False}},
+                "transport": NO_SHARED_MEMORY,
             }
             cfg = _nest(client, clients.get(name, {}))
             written.append(_write(out / variant / f"{name}.json5", cfg, private=True))

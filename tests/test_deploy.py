@@ -78,7 +78,8 @@ def test_every_generated_file_parses(tmp_path, secure):
     assert len(configs) == 2 * 8  # router, sim, 6 nodes; host and Kubernetes variants
     for path in configs:
         json.loads(path.read_text())
-        make_config("router" if path.stem == "router" else "client", None, file=str(path))
+        conf = make_config("router" if path.stem == "router" else "client", None, file=str(path))
+        assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
     router = json.loads((out / "zenoh" / "router.json5").read_text())
     assert ("access_control" in router) == (secure != "off")
     units = sorted((out / "systemd").glob("*.service"))
