@@ -34,6 +34,13 @@ HANDSHAKE_TIMEOUT_MS = 60_000
 CONNECT_TIMEOUT_MS = 120_000
 
 
+# Zenoh settings of every session, ours and the deploy files': shared memory maps a 16 MB
+# pool of every process into every other (80 MB of each node's RSS at 6 agents) and leaves
+# the pools of killed processes in /dev/shm, and it only ever carried the update tokens,
+# the one message over its 3 KB threshold (docs/benchmarks.md, "Memory")
+SESSION_SETTINGS = {"transport/shared_memory/enabled": False}
+
+
 def make_config(
     mode: str,
     endpoint: str | None,
@@ -52,11 +59,8 @@ def make_config(
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    # Zenoh's shared memory maps a 16 MB pool of every process into every other (80 MB of
-    # each node's RSS at 6 agents) and leaves the pools of killed processes in
-    # /dev/shm; it only ever carried the update tokens, the one message over its 3 KB
-    # threshold (docs/benchmarks.md, "Memory")
-    conf.insert_json5("transport/shared_memory/enabled", "false")
+    for path, value in SESSION_SETTINGS.items():
+        conf.insert_json5(path, json.dumps(value))
     if mode == "router":
         conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
         # hundreds of agents connect at once (Zenoh's defaults: 100 pending handshakes,

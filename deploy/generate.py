@@ -35,6 +35,7 @@ from pathlib import Path
 import yaml
 
 from bus.keys import KeySpace
+from bus.session import SESSION_SETTINGS
 from deploy import security
 
 K8S_ROUTER = "safehop-router"  # the router's Service name inside the cluster
@@ -98,12 +99,6 @@ def read_hosts(path: str | Path) -> Placement:
     return place
 
 
-# as bus/session.py's own configs: Zenoh's shared-memory pools cost 16 MB per peer in
-# every process and carried only the update tokens (docs/benchmarks.md); a deployment that
-# co-locates processes may turn it back on here
-NO_SHARED_MEMORY = {"shared_memory": {"enabled": False}}
-
-
 def generate(place: Placement, out: str | Path, hoods: list[tuple[int, ...]]) -> list[Path]:
     """Write everything under ``out``; returns the files written."""
     out = Path(out)
@@ -118,9 +113,9 @@ def generate(place: Placement, out: str | Path, hoods: list[tuple[int, ...]]) ->
             "mode": "router",
             "listen": {"endpoints": [f"{place.scheme}/{listen}:{place.port}"]},
             "scouting": {"multicast": {"enabled": False}},
-            "transport": NO_SHARED_MEMORY,
         }
-        written.append(_write(out / variant / "router.json5", _nest(router, router_extra)))
+        router = _nest(router, {**SESSION_SETTINGS, **router_extra})
+        written.append(_write(out / variant / "router.json5", router))
         for name in names:
             client = {
                 "mode": "client",
@@ -129,9 +124,8 @@ def generate(place: Placement, out: str | Path, hoods: list[tuple[int, ...]]) ->
                     "timeout_ms": 30000,
                 },
                 "scouting": {"multicast": {"enabled": False}},
-                "transport": NO_SHARED_MEMORY,
             }
-            cfg = _nest(client, clients.get(name, {}))
+            cfg = _nest(client, {**SESSION_SETTINGS, **clients.get(name, {})})
             written.append(_write(out / variant / f"{name}.json5", cfg, private=True))
     written += _systemd(place, out, names)
     written.append(_write(out / "compose" / "docker-compose.yml", _compose(place, names)))
