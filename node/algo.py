@@ -104,7 +104,8 @@ class LagrangeMultiplier:
     - "mappo-l" (MAPPO-L / SafePO's multi-agent scripts), per minibatch:
       λ ← max(0, λ + α_λ((1−γ)(J_c − d) + mean(r · A_c)));
     - "adam" (SafePO's and OmniSafe's PPO-Lag), per iteration: one Adam step of size α_λ on
-      the loss −λ·(J_c − d) (β₁ 0.9, β₂ ``beta2``), then λ projected onto [0, λ_max];
+      the loss −λ·e (β₁ 0.9, β₂ ``beta2``), then λ projected onto [0, λ_max], where e is
+      J_c − d, or with ``error_clip`` c > 0 the error in units of the limit clipped to ±c;
     - "pid" (Stooke et al., 2020), per iteration, on the error e = (J_c − d)/max(d, 1)
       normalised by the limit: I ← clip(I + e, 0, λ_max/K_i) (no windup either way),
       λ = clip(K_p e + K_i I + K_d max(0, e − e_prev), 0, λ_max).
@@ -122,6 +123,7 @@ class LagrangeMultiplier:
     max_value: float = 100.0
     beta2: float = 0.999
     margin: float = 0.0
+    error_clip: float = 0.0
     integral: float = 0.0
     prev_error: float = 0.0
     adam_m: float = 0.0
@@ -142,6 +144,7 @@ class LagrangeMultiplier:
             max_value=cfg.max,
             beta2=cfg.beta2,
             margin=cfg.margin,
+            error_clip=cfg.error_clip,
         )
 
     @property
@@ -159,7 +162,10 @@ class LagrangeMultiplier:
         if self.rule == "pid":
             self._pid_step((episode_cost - limit) / max(limit, 1.0))
         elif self.rule == "adam":
-            self._adam_step(-(episode_cost - limit))  # d/dλ of the loss −λ·(J_c − d)
+            error = episode_cost - limit
+            if self.error_clip > 0:
+                error = float(np.clip(error / max(limit, 1.0), -self.error_clip, self.error_clip))
+            self._adam_step(-error)  # d/dλ of the loss −λ·e
 
     def _pid_step(self, error: float) -> None:
         ceiling = self.max_value / self.ki if self.ki > 0 else float("inf")

@@ -39,6 +39,10 @@ class LagrangeConfig:
     # adam: the decay of its second moment. 0.999 (torch's, SafePO's) remembers ~1000
     # iterations, so the large errors of a run's start keep damping its late steps
     beta2: float = 0.999
+    # adam: when > 0, the error it steps on is (J_c − d)/d clipped to ±error_clip. Adam's step
+    # is scale-free, so only the clip matters: a start 20× over the limit no longer fills the
+    # second moment, and an error of 0.1·d late in a run still moves λ
+    error_clip: float = 0.0
     # every rule moves λ against d·(1 − margin), a tightened limit: an integral rule holds
     # J_c near its target only on average, so a target at d leaves every other window over d
     margin: float = 0.0
@@ -58,7 +62,7 @@ class LagrangeConfig:
                     f"learner.lagrange.{name} {value!r} is unknown; "
                     f"choose one of {', '.join(options)}"
                 )
-        for name in ("init", "lr", "kp", "ki", "kd", "max"):
+        for name in ("init", "lr", "kp", "ki", "kd", "max", "error_clip"):
             if getattr(self, name) < 0:
                 raise ValueError(f"learner.lagrange.{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.beta2 < 1:

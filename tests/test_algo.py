@@ -133,6 +133,28 @@ def test_a_short_second_moment_lets_late_errors_move_lambda_at_full_step():
     assert moved[0.999] < 0.2 * 0.035
 
 
+def test_a_clipped_error_keeps_a_late_small_excess_moving_lambda():
+    """A run's shape: 30 iterations 24·d over the limit, 100 just under it, then 50 at
+    0.12·d over. On the raw error Adam's second moment still holds the start and λ creeps
+    at about 1% of α_λ per iteration; with the error in units of d clipped to ±1 it moves
+    at over a tenth of α_λ, and the start's steps are the same full α_λ either way."""
+    moved, start = {}, {}
+    for clip in (0.0, 1.0):
+        lag = LagrangeMultiplier(rule="adam", value=0.0, lr=0.14, error_clip=clip, max_value=1e9)
+        for _ in range(30):
+            lag.iteration_step(episode_cost=625.0, limit=25.0)
+        start[clip] = lag.value
+        for _ in range(100):
+            lag.iteration_step(episode_cost=20.0, limit=25.0)
+        before = lag.value
+        for _ in range(50):
+            lag.iteration_step(episode_cost=28.0, limit=25.0)
+        moved[clip] = (lag.value - before) / 50
+    assert start[0.0] == pytest.approx(start[1.0], rel=1e-6)
+    assert moved[0.0] < 0.02 * 0.14
+    assert moved[1.0] > 0.1 * 0.14
+
+
 def test_lambda_moves_against_the_tightened_limit():
     """With margin 0.5 and d = 25, λ targets 12.5: a J_c of 20 raises λ, 10 lowers it."""
     for cost, rises in ((20.0, True), (10.0, False)):
