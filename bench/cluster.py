@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -99,6 +100,7 @@ def run_speed(spec: SpeedRun) -> dict:
         out["agents_per_process"] = spec.per_process
         if spec.transport == "zenoh":
             out.update(_cluster_measures(run_dir, rows[1:] or rows))
+            out.update(_cpu_limit(out["cpu_s_per_iteration"], spec))
     return out
 
 
@@ -160,6 +162,20 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     }
 
 
+def _cpu_limit(cpu: dict, spec: SpeedRun) -> dict:
+    """What the CPU alone allows: on a machine whose every core is busy, an iteration
+    takes at least its CPU-seconds over the cores, however well the processes overlap. A
+    ratio target above this bound needs less CPU per step, not better scheduling."""
+    cores = os.cpu_count() or 1
+    steps = spec.envs * spec.rollout
+    agents = task_info(spec.task)["agents"]
+    return {
+        "cores": cores,
+        "cpu_limit_end_to_end_env_steps_per_s": round(cores * steps / sum(cpu.values())),
+        "node_cpu_ms_per_agent_step": round(1000 * cpu["nodes"] / (agents * spec.rollout), 3),
+    }
+
+
 def _per_role(seconds: dict, n_iter: int) -> dict:
     nodes = sum(v for k, v in seconds.items() if k.startswith("node"))
     return {
@@ -200,6 +216,9 @@ def bench(
             ),
             "zenoh_end_to_end_over_inproc": round(
                 zenoh["end_to_end_env_steps_per_s"] / inproc["end_to_end_env_steps_per_s"], 3
+            ),
+            "cpu_limit_end_to_end_over_physics": round(
+                zenoh["cpu_limit_end_to_end_env_steps_per_s"] / physics, 3
             ),
         }
     return out
