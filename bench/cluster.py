@@ -100,7 +100,8 @@ def run_speed(spec: SpeedRun) -> dict:
         out["agents_per_process"] = spec.per_process
         if spec.transport == "zenoh":
             out.update(_cluster_measures(run_dir, rows[1:] or rows))
-            out.update(_cpu_limit(out["cpu_s_per_iteration"], spec))
+            split = out["node_loop_cpu_s_per_iteration"]
+            out.update(_cpu_limit(out["cpu_s_per_iteration"], split, spec))
     return out
 
 
@@ -137,6 +138,8 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
         # of which in Zenoh's own threads (routing in the coordinator, links everywhere)
         "zenoh_cpu_s_per_iteration": _per_role(zenoh_cpu, n_iter),
         "coordinator_cpu_over_sim": round(cpu["coordinator"] / cpu["sim"], 3),
+        # the node loops' own thread, by activity (node/process.py), all nodes together
+        "node_loop_cpu_s_per_iteration": _split_per_iteration(resources, n_iter),
         "step_rtt_p50_ms": round(float(np.mean([r["step_rtt_p50_ms"] for r in rows])), 2),
         "step_rtt_p99_ms": round(float(np.mean([r["step_rtt_p99_ms"] for r in rows])), 2),
         "sim_wait_s_per_iteration": round(float(np.mean([r["sim_wait_s"] for r in rows])), 2),
@@ -162,17 +165,29 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     }
 
 
-def _cpu_limit(cpu: dict, spec: SpeedRun) -> dict:
+def _split_per_iteration(resources: dict, n_iter: int) -> dict:
+    total: dict[str, float] = {}
+    for split in resources.get("cpu_split_s", {}).values():
+        for activity, seconds in split.items():
+            total[activity] = total.get(activity, 0.0) + seconds
+    return {a: round(s / n_iter, 3) for a, s in sorted(total.items(), key=lambda x: -x[1])}
+
+
+def _cpu_limit(cpu: dict, split: dict, spec: SpeedRun) -> dict:
     """What the CPU alone allows: on a machine whose every core is busy, an iteration
     takes at least its CPU-seconds over the cores, however well the processes overlap. A
     ratio target above this bound needs less CPU per step, not better scheduling."""
     cores = os.cpu_count() or 1
     steps = spec.envs * spec.rollout
     agents = task_info(spec.task)["agents"]
+    per_agent_step = 1000 / (agents * spec.rollout)  # CPU-s per iteration -> ms
     return {
         "cores": cores,
         "cpu_limit_end_to_end_env_steps_per_s": round(cores * steps / sum(cpu.values())),
-        "node_cpu_ms_per_agent_step": round(1000 * cpu["nodes"] / (agents * spec.rollout), 3),
+        "node_cpu_ms_per_agent_step": round(cpu["nodes"] * per_agent_step, 3),
+        "node_loop_cpu_ms_per_agent_step": {
+            a: round(s * per_agent_step, 3) for a, s in split.items()
+        },
     }
 
 

@@ -122,6 +122,7 @@ _FIELDS: dict[str, dict[str, tuple[str | tuple[str, ...], int] | str]] = {
         "peak_rss_mb": "number",
         "cpu_s": "number",
         "cpu_zenoh_s": "number",
+        "cpu_split_s": "map",  # the node loop's CPU by activity (bus/traffic.py: CpuSplit)
         "refused": "map",
         "epoch": "int",
         "ready": "bool",

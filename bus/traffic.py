@@ -3,11 +3,14 @@ counters per direction, key kind and peer (the PyPI wheel exposes none), and pea
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import resource
 import threading
+import time
 from collections import defaultdict
+from collections.abc import Iterator
 
 
 class Traffic:
@@ -73,3 +76,37 @@ def zenoh_cpu_seconds() -> float:
             continue
         total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of stat)
     return round(total / _CLOCK_TICKS, 3)
+
+
+class CpuSplit:
+    """One thread's CPU time by activity, exclusive: time in a nested activity counts to it,
+    not to the one around it, and time outside every activity counts to ``OUTSIDE``. The
+    node's loop is one thread, so its split is that loop's CPU, to the microsecond, with
+    none of a sampling profiler's cost or bias."""
+
+    OUTSIDE = "loop"
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+        self._current = self.OUTSIDE
+        self._mark = time.thread_time()
+
+    @contextlib.contextmanager
+    def on(self, activity: str) -> Iterator[None]:
+        outer = self._switch(activity)
+        try:
+            yield
+        finally:
+            self._switch(outer)
+
+    def _switch(self, activity: str) -> str:
+        now = time.thread_time()
+        self.seconds[self._current] += now - self._mark
+        self._mark = now
+        outer, self._current = self._current, activity
+        return outer
+
+    def snapshot(self) -> dict[str, float]:
+        """Cumulative seconds per activity, up to now (call from the measured thread)."""
+        self._switch(self._current)
+        return {name: round(s, 4) for name, s in sorted(self.seconds.items())}

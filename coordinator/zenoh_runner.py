@@ -320,6 +320,7 @@ class ZenohRunner(BaseRunner):
         self._cpu = {SIMULATOR: report.get("cpu_s")}
         self._cpu_zenoh = {SIMULATOR: report.get("cpu_zenoh_s")}
         self._refused = {SIMULATOR: report.get("refused", {})}
+        self._cpu_split: dict[str, dict] = {}
         return {**episode_stats(report["returns"], report["costs"]), **report.get("timing", {})}
 
     def train(self) -> dict:
@@ -356,6 +357,8 @@ class ZenohRunner(BaseRunner):
             ):
                 seen[host] = max(seen.get(host) or 0.0, report.get(field) or 0.0)
             self._refused[node.name] = report.get("refused", {})
+            # per agent, not per host: each agent's loop is a thread of its own
+            self._cpu_split[node.name] = report.get("cpu_split_s", {})
         self.ledger.record(COORDINATOR, self.bus.traffic.snapshot())
         self._peak_rss[COORDINATOR] = peak_rss_mb()
         self._cpu[COORDINATOR] = cpu_seconds()
@@ -366,6 +369,7 @@ class ZenohRunner(BaseRunner):
             "peak_rss_mb": self._peak_rss,
             "cpu_s": self._cpu,
             "cpu_zenoh_s": self._cpu_zenoh,
+            "cpu_split_s": self._cpu_split,
             "refused": self._refused,
         }
         self.run_dir.write_json(RESOURCES_FILE, {"iteration": k, **resources})

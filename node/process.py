@@ -33,7 +33,7 @@ from bus.schema import (
     token_check,
 )
 from bus.session import Bus
-from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
+from bus.traffic import CpuSplit, cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from node.algo import compound_factor
 from node.learner import Learner, make_learner
 from simulator.env import group_slices
@@ -109,7 +109,8 @@ class _Node:
         self.agent, self.hood = learner.agent, topology.neighbourhoods[learner.agent]
         self.sequential, self.store = cfg.preset_spec.sequential, store
         self.slices = group_slices(cfg.num_envs, cfg.env_groups)
-        self.inbox = _Inbox(bus, self.hood, self.agent, idle=self._background)
+        self.cpu = CpuSplit()  # this loop's CPU by activity, in every report
+        self.inbox = _Inbox(bus, self.hood, self.agent, idle=self._background, cpu=self.cpu)
         self.unreported: dict | None = None  # the iteration whose critics still train
 
     def run(self) -> None:
@@ -126,9 +127,10 @@ class _Node:
             wait = cfg.train_timeout_s if seq % T in (0, 1) else 2 * cfg.step_timeout_s
             for g, copies in enumerate(self.slices):
                 msgs = self.inbox.states(seq, g, wait)
-                inputs[g] = self._inputs(msgs, "state")
-                if prev[g] is not None:
-                    self._record(prev[g], msgs, inputs[g], copies)
+                with self.cpu.on("record"):
+                    inputs[g] = self._inputs(msgs, "state")
+                    if prev[g] is not None:
+                        self._record(prev[g], msgs, inputs[g], copies)
                 if not boundary and seq < total:
                     prev[g] = self._act(seq, g, inputs[g])
             if boundary:
@@ -142,10 +144,9 @@ class _Node:
         return self.topology.inputs({j: msgs[j][field] for j in self.hood}, self.agent)
 
     def _act(self, seq: int, group: int, inputs: np.ndarray) -> tuple:
-        action, logp = self.learner.act(inputs)
-        self.bus.put(
-            self.bus.keys.action(self.agent), {"seq": seq, "group": group, "action": action}
-        )
+        with self.cpu.on("act"):
+            action, logp = self.learner.act(inputs)
+        self._put(self.bus.keys.action(self.agent), {"seq": seq, "group": group, "action": action})
         if seq == 0 and group == 0:
             print(f"node {self.agent}: acting (first action sent)", flush=True)
         return inputs, action, logp
@@ -158,7 +159,15 @@ class _Node:
             *prev, own["reward"], own["cost"], own["terminated"], done, finals, copies
         )
 
+    def _put(self, key: str, message: dict) -> None:
+        with self.cpu.on("send"):
+            self.bus.put(key, message)
+
     def _train(self, iteration: int, last_inputs: np.ndarray) -> None:
+        with self.cpu.on("update"):
+            self._update(iteration, last_inputs)
+
+    def _update(self, iteration: int, last_inputs: np.ndarray) -> None:
         self._finish_report()  # the previous iteration's critics, if a short rollout outran them
         learner = self.learner
         learner.prepare(last_inputs)
@@ -171,11 +180,11 @@ class _Node:
         order, pos = token["order"], token["position"]
         back = {"iteration": iteration, "order": order, "position": pos + 1}
         if token.get("parallel"):  # a simultaneous update: straight back, no factor
-            self.bus.put(self.bus.keys.token(COORDINATOR), {**back, "parallel": True})
+            self._put(self.bus.keys.token(COORDINATOR), {**back, "parallel": True})
         else:
             passed = compound_factor([f for f in (token.get("factor"), ratio) if f is not None])
             nxt = order[pos + 1] if pos + 1 < len(order) else COORDINATOR
-            self.bus.put(self.bus.keys.token(nxt), {**back, "factor": passed})
+            self._put(self.bus.keys.token(nxt), {**back, "factor": passed})
         learner.start_critics()  # runs in the gaps from now on (see _background)
         learner.finish_iteration()
         self.unreported = {
@@ -195,8 +204,7 @@ class _Node:
             sources = learner.sources(phase)
             if len(sources) > 1:
                 message = {"iteration": iteration, "phase": phase, "data": data}
-                key = getattr(self.bus.keys, on[phase])(self.agent)
-                self.bus.put(key, message)
+                self._put(getattr(self.bus.keys, on[phase])(self.agent), message)
             wait = self.cfg.train_timeout_s
             received = self.inbox.peers(iteration, phase, set(sources), wait)
             try:
@@ -208,8 +216,9 @@ class _Node:
         """Idle work between messages: one critic minibatch. True when it did some."""
         if self.unreported is None:
             return False
-        if self.learner.critic_step():
-            return True
+        with self.cpu.on("critic"):
+            if self.learner.critic_step():
+                return True
         self._finish_report()
         return True
 
@@ -218,7 +227,12 @@ class _Node:
         if self.unreported is None:
             return
         pending, self.unreported = self.unreported, None
-        stats = {**self.learner.finish_critics(), **pending["stats"]}
+        with self.cpu.on("critic"):
+            stats = {**self.learner.finish_critics(), **pending["stats"]}
+        with self.cpu.on("report"):
+            self._report(pending, stats)
+
+    def _report(self, pending: dict, stats: dict) -> None:
         if self.store.directory is not None:
             self._save(pending["iteration"], pending["actor_state"])
         self.bus.put(
@@ -230,6 +244,7 @@ class _Node:
                 "peak_rss_mb": peak_rss_mb(),
                 "cpu_s": cpu_seconds(),
                 "cpu_zenoh_s": zenoh_cpu_seconds(),
+                "cpu_split_s": self.cpu.snapshot(),
                 "traffic": self.bus.traffic.snapshot(),
                 "refused": dict(self.bus.guard.refused),
             },
@@ -251,15 +266,22 @@ class _Inbox:
     neighbours' peer values by (iteration, phase). While nothing is waiting it runs ``idle``
     (a unit of background work) instead of blocking."""
 
-    def __init__(self, bus: Bus, hood: tuple[int, ...], agent: int, idle=None):
+    def __init__(
+        self, bus: Bus, hood: tuple[int, ...], agent: int, idle=None, cpu: CpuSplit | None = None
+    ):
         self.bus, self.hood = bus, set(hood)
         self.idle = idle or (lambda: False)
+        self.cpu = cpu or CpuSplit()
         self.pending: dict[tuple[int, int], dict[int, dict]] = {}
         self.tokens: dict[int, dict] = {}
         self.agent = agent
         self.peer_values: dict[tuple[int, str], dict[int, np.ndarray]] = {}
 
     def _pump(self, deadline: float, what: str, suspects: tuple[str, ...] = ()) -> None:
+        with self.cpu.on("receive"):
+            self._take(deadline, what, suspects)
+
+    def _take(self, deadline: float, what: str, suspects: tuple[str, ...]) -> None:
         item = self.bus.poll()
         while item is None and self.idle():
             item = self.bus.poll()

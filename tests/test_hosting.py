@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from bus.traffic import CpuSplit
 from coordinator.config import ConfigError, load_config
 from coordinator.process import parse_agents
 from coordinator.rundir import RunDir
@@ -52,9 +53,38 @@ def test_a_killed_host_of_three_agents_is_restarted_and_the_run_is_unchanged(tmp
     for process, total in resources["cpu_s"].items():  # Zenoh's threads: a part of each
         assert 0 <= resources["cpu_zenoh_s"][process] < total, process
     assert resources["cpu_zenoh_s"]["coordinator"] > 0  # the router
+    # each agent's loop, by activity: a part of its host's CPU outside Zenoh's threads
+    split = resources["cpu_split_s"]
+    assert sorted(split) == [f"node_{i}" for i in range(6)]
+    for host, agents in (("nodes_0-2", range(3)), ("nodes_3-5", range(3, 6))):
+        loops = sum(sum(split[f"node_{i}"].values()) for i in agents)
+        assert 0 < loops < resources["cpu_s"][host] - resources["cpu_zenoh_s"][host]
+        for i in agents:
+            assert {"act", "receive", "send", "record", "update", "critic"} <= set(
+                split[f"node_{i}"]
+            )
     # no shared-memory pools (bus/session.py), so a killed process leaves none behind
     pools = [p for p in Path("/dev/shm").glob("*.zenoh") if p.stat().st_mtime >= started]
     assert not pools
+
+
+def test_the_cpu_split_charges_a_nested_activity_to_itself_only():
+    def burn(seconds: float) -> None:
+        end = time.thread_time() + seconds
+        while time.thread_time() < end:
+            pass
+
+    split = CpuSplit()
+    with split.on("outer"):
+        burn(0.05)
+        with split.on("inner"):
+            burn(0.1)
+        burn(0.05)
+    time.sleep(0.2)  # waiting is not CPU
+    parts = split.snapshot()
+    assert parts["inner"] == pytest.approx(0.1, abs=0.02)
+    assert parts["outer"] == pytest.approx(0.1, abs=0.02)
+    assert parts[CpuSplit.OUTSIDE] < 0.02
 
 
 def test_a_secure_run_gives_each_hosted_agent_its_own_credentials(tmp_path, reference):
