@@ -134,6 +134,9 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
         "sim_physics_share": round(
             sum(r["sim_physics_s"] for r in rows) / sum(r["rollout_s"] for r in rows), 3
         ),
+        # wall seconds in mj_step per iteration: against the physics-only bench, how much
+        # the work on the sibling core slows the physics itself
+        "sim_physics_s_per_iteration": round(sum(r["sim_physics_s"] for r in rows) / len(rows), 3),
         "cpu_s_per_iteration": _per_role(cpu, n_iter),
         # of which in Zenoh's own threads (routing in the coordinator, links everywhere)
         "zenoh_cpu_s_per_iteration": _per_role(zenoh_cpu, n_iter),
@@ -234,6 +237,11 @@ def bench(
             ),
             "cpu_limit_end_to_end_over_physics": round(
                 zenoh["cpu_limit_end_to_end_env_steps_per_s"] / physics, 3
+            ),
+            # mj_step's speed inside the cluster over its speed alone: the rollout's ceiling
+            # on a machine whose cores share one physical core
+            "physics_in_cluster_over_physics": round(
+                envs * rollout / zenoh["sim_physics_s_per_iteration"] / physics, 3
             ),
         }
     return out
