@@ -198,8 +198,8 @@ class InprocRunner(BaseRunner):
 
     def train(self) -> dict:
         order = self.draw_order()
+        progress = self.iteration / self.cfg.iterations  # of the iterations before this one
         if self.cfg.preset_spec.networked:
-            progress = self.iteration / self.cfg.iterations
             per_agent = drive_in_process(self.learners, progress)
             for lrn in self.learners:
                 lrn.finish_iteration()
@@ -209,7 +209,7 @@ class InprocRunner(BaseRunner):
         ratios: dict[int, np.ndarray] = {}
         for i in order:
             factor = self._factor(i, ratios) if sequential else None
-            ratio, actor_stats = self.learners[i].update_actor(factor)
+            ratio, actor_stats = self.learners[i].update_actor(factor, progress)
             ratios[i] = ratio
             per_agent[i].update(actor_stats)
         for i, lrn in enumerate(self.learners):

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 LAGRANGE_RULES = ("mappo-l", "adam", "pid")
 EPISODE_COSTS = ("episodes", "rate", "window")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
+ACTOR_LR_DECAYS = ("constant", "linear")
 UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo", "primal-dual", "safe-dec-pg")
 # rules whose policy is linear in its input (a softmax over a linear map), not an MLP
 LINEAR_POLICY_RULES = ("safe-dec-pg",)
@@ -188,6 +189,9 @@ class LearnerConfig:
     """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (docs/algorithm.md)."""
 
     actor_lr: float = 9e-5
+    # "linear": the PPO rules' actor lr falls from actor_lr to 0 over the run, one step per
+    # iteration, as OmniSafe's PPO-Lag (linear_lr_decay); "constant": MAPPO-L's and HARL's
+    actor_lr_decay: str = "constant"
     critic_lr: float = 5e-3
     epochs: int = 5
     minibatches: int = 40
@@ -220,6 +224,11 @@ class LearnerConfig:
                 raise ValueError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
+        if self.actor_lr_decay not in ACTOR_LR_DECAYS:
+            raise ValueError(
+                f"learner.actor_lr_decay {self.actor_lr_decay!r} is unknown; "
+                f"choose one of {', '.join(ACTOR_LR_DECAYS)}"
+            )
         if self.update not in UPDATE_RULE_NAMES:
             raise ValueError(
                 f"learner.update {self.update!r} is unknown; "

@@ -324,10 +324,16 @@ class Learner:
         self.start_critics()
         return self.finish_critics()
 
-    def update_actor(self, factor: np.ndarray | None) -> tuple[np.ndarray, dict]:
+    def update_actor(
+        self, factor: np.ndarray | None, progress: float = 0.0
+    ) -> tuple[np.ndarray, dict]:
         """The actor update of this agent's rule, weighted by the sequential factor M (ones
-        when None). Returns this agent's ratio π_new/π_old on the whole batch (for the next
-        agent's M)."""
+        when None), ``progress`` (the fraction of the run's iterations done before this one)
+        into the run. Returns this agent's ratio π_new/π_old on the whole batch (for the
+        next agent's M)."""
+        lr = self.cfg.actor_lr * (1 - progress if self.cfg.actor_lr_decay == "linear" else 1)
+        for group in self.actor_opt.param_groups:
+            group["lr"] = lr
         batch = self._batch
         minibatches = self._minibatches(len(batch), self.np_rng)
         ratio, stats = self.update_rule.update(

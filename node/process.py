@@ -176,7 +176,7 @@ class _Node:
         if self.cfg.preset_spec.networked:
             ratio, stats = None, self._networked_update(iteration)
         else:
-            ratio, stats = learner.update_actor(factor)
+            ratio, stats = learner.update_actor(factor, (iteration - 1) / self.cfg.iterations)
         order, pos = token["order"], token["position"]
         back = {"iteration": iteration, "order": order, "position": pos + 1}
         if token.get("parallel"):  # a simultaneous update: straight back, no factor

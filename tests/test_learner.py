@@ -16,8 +16,9 @@ from node.learner import Learner
 T, B, OBS, ACT = 20, 3, 6, 2
 
 
-def _filled(seed: int = 0) -> tuple[Learner, np.ndarray]:
-    learner = Learner(0, OBS, ACT, LearnerConfig(minibatches=4), seed, T, B, episode_length=10)
+def _filled(seed: int = 0, cfg: LearnerConfig | None = None) -> tuple[Learner, np.ndarray]:
+    cfg = cfg or LearnerConfig(minibatches=4)
+    learner = Learner(0, OBS, ACT, cfg, seed, T, B, episode_length=10)
     g = np.random.default_rng(seed)
     obs = g.standard_normal((B, OBS)).astype(np.float32)
     for t in range(T):
@@ -78,6 +79,25 @@ def test_critic_update_gives_the_same_numbers_whenever_it_runs():
     between.finish_critics()
     np.testing.assert_array_equal(after.parameters_vector(), before.parameters_vector())
     np.testing.assert_array_equal(after.parameters_vector(), between.parameters_vector())
+
+
+def test_a_linear_actor_lr_decay_steps_at_the_lr_left_at_that_point_of_the_run():
+    """Three quarters into the run the linear decay's step is the constant rule's at a
+    quarter of the lr, bit for bit; at the start it is the constant rule's."""
+    lr = 3e-4
+
+    def updated(decay: str, actor_lr: float, progress: float) -> np.ndarray:
+        cfg = LearnerConfig(minibatches=4, actor_lr=actor_lr, actor_lr_decay=decay)
+        learner, _ = _filled(cfg=cfg)
+        learner.update_actor(None, progress)
+        return learner.parameters_vector()
+
+    late = updated("linear", lr, 0.75)
+    np.testing.assert_array_equal(late, updated("constant", lr / 4, 0.75))
+    assert not np.array_equal(late, updated("constant", lr, 0.75))
+    np.testing.assert_array_equal(updated("linear", lr, 0.0), updated("constant", lr, 0.5))
+    with pytest.raises(ValueError, match="actor_lr_decay 'cosine' is unknown"):
+        LearnerConfig(actor_lr_decay="cosine").validate()
 
 
 def test_checkpoint_round_trip_continues_bit_for_bit():
