@@ -9,9 +9,12 @@ distributed rollout and end-to-end env-steps/s; the distributed per-step round t
 (simulator publishes a group's states -> holds all its actions) p50/p99 and the time the
 simulator sat waiting; messages and bytes received per agent per step (the worst node and
 the mean); codec framing over the array payload; peak RSS and CPU seconds per iteration
-per process, and the part of that CPU spent in Zenoh's own threads. Each run has a fresh
+per process, the part of that CPU spent in Zenoh's own threads, and each node loop's CPU
+by activity (node/process.py); the bound the CPU alone puts on the end-to-end speed, and
+mj_step's speed inside the cluster over its speed alone. Each run has a fresh
 interpreter, so the coordinator's numbers are its own. The first iteration of each run
-warms up and is left out. ``--agents-per-process`` adds, for the first task, Zenoh runs
+warms up and is left out, of the speeds and of the CPU (start-up included).
+``--agents-per-process`` adds, for the first task, Zenoh runs
 whose node processes host k agents each (the agents keep their own keys and messages, so
 the traffic is the same; what changes is how many processes share the cores).
 """
@@ -127,7 +130,7 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     framing = rep["framing"]
     wire = sum(f["bytes"] for f in framing.values())
     arrays = sum(f["array_bytes"] for f in framing.values())
-    cpu, zenoh_cpu, n_iter = resources["cpu_s"], resources["cpu_zenoh_s"], resources["iteration"]
+    cpu, zenoh_cpu, split, n_iter = _steady_cpu(resources)
     return {
         # the simulator's time in mj_step over the rollout's wall time: how close the
         # rollout came to the physics limit at the CPU speed of that very moment
@@ -142,7 +145,7 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
         "zenoh_cpu_s_per_iteration": _per_role(zenoh_cpu, n_iter),
         "coordinator_cpu_over_sim": round(cpu["coordinator"] / cpu["sim"], 3),
         # the node loops' own thread, by activity (node/process.py), all nodes together
-        "node_loop_cpu_s_per_iteration": _split_per_iteration(resources, n_iter),
+        "node_loop_cpu_s_per_iteration": _split_per_iteration(split, n_iter),
         "step_rtt_p50_ms": round(float(np.mean([r["step_rtt_p50_ms"] for r in rows])), 2),
         "step_rtt_p99_ms": round(float(np.mean([r["step_rtt_p99_ms"] for r in rows])), 2),
         "sim_wait_s_per_iteration": round(float(np.mean([r["sim_wait_s"] for r in rows])), 2),
@@ -168,9 +171,26 @@ def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
     }
 
 
-def _split_per_iteration(resources: dict, n_iter: int) -> dict:
+def _steady_cpu(resources: dict) -> tuple[dict, dict, dict, int]:
+    """CPU-s per process, of Zenoh's threads, and of each node loop by activity, grown
+    since the first iteration (the processes' start-up and the warm-up left out), and the
+    iterations they cover."""
+    first, n_iter = resources.get("at_first_iteration"), resources["iteration"]
+    now = (resources["cpu_s"], resources["cpu_zenoh_s"], resources.get("cpu_split_s", {}))
+    if not first or n_iter <= first["iteration"]:
+        return (*now, n_iter)
+
+    def grown(later: dict, earlier: dict) -> dict:
+        return {k: v - earlier.get(k, 0.0) for k, v in later.items()}
+
+    split = {n: grown(parts, first["cpu_split_s"].get(n, {})) for n, parts in now[2].items()}
+    cpu, zenoh_cpu = grown(now[0], first["cpu_s"]), grown(now[1], first["cpu_zenoh_s"])
+    return cpu, zenoh_cpu, split, n_iter - first["iteration"]
+
+
+def _split_per_iteration(splits: dict, n_iter: int) -> dict:
     total: dict[str, float] = {}
-    for split in resources.get("cpu_split_s", {}).values():
+    for split in splits.values():
         for activity, seconds in split.items():
             total[activity] = total.get(activity, 0.0) + seconds
     return {a: round(s / n_iter, 3) for a, s in sorted(total.items(), key=lambda x: -x[1])}

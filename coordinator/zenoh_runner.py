@@ -4,6 +4,7 @@ gathers metrics and traffic. Same base loop as the in-process runner."""
 
 from __future__ import annotations
 
+import copy
 import sys
 import threading
 import time
@@ -67,6 +68,9 @@ class ZenohRunner(BaseRunner):
             keyring=keyring or Keyring.plain(COORDINATOR, self.run_key),
         )
         self._closed = False
+        # the CPU counters at the first iteration this coordinator completed: what a
+        # benchmark subtracts to leave out the processes' start-up (imports, sessions)
+        self._cpu_at_first: dict | None = None
         self.bus.guard.limits = cfg.message_limits(self.keys, self.topology)
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
         if self.run_key is not None:  # plain: whoever reaches the router may ask (docs)
@@ -372,6 +376,11 @@ class ZenohRunner(BaseRunner):
             "cpu_split_s": self._cpu_split,
             "refused": self._refused,
         }
+        if self._cpu_at_first is None:
+            self._cpu_at_first = {"iteration": k} | copy.deepcopy(
+                {key: resources[key] for key in ("cpu_s", "cpu_zenoh_s", "cpu_split_s")}
+            )
+        resources["at_first_iteration"] = self._cpu_at_first
         self.run_dir.write_json(RESOURCES_FILE, {"iteration": k, **resources})
         if k == 1:
             self._write_subscriptions()
