@@ -17,7 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def processes_of_run(run_id: str) -> list[int]:
-    """PIDs of live processes started for a run (their command line names it)."""
+    """PIDs of live processes started for a run (their command line names it). A child
+    caught between fork and exec still shows its parent's command line; it is left out."""
     pids = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
@@ -25,7 +26,10 @@ def processes_of_run(run_id: str) -> list[int]:
         try:
             args = (entry / "cmdline").read_bytes().split(b"\0")
             status = (entry / "status").read_text()
-        except OSError:
+            ppid = status.split("PPid:\t", 1)[1].split("\n", 1)[0]
+            if (Path("/proc") / ppid / "cmdline").read_bytes().split(b"\0") == args:
+                continue
+        except (OSError, IndexError):
             continue
         if "State:\tZ" in status:
             continue
