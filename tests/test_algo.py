@@ -116,6 +116,16 @@ def test_running_norm_matches_numpy():
     np.testing.assert_allclose(norm.denormalize(norm.normalize(data)), data)
 
 
+def _lambda_after_phases(lag: LagrangeMultiplier, phases: list[tuple[float, int]]) -> list:
+    """λ after each phase of (J_c, iterations) against d = 25, from its start."""
+    seen = [lag.value]
+    for cost, iterations in phases:
+        for _ in range(iterations):
+            lag.iteration_step(episode_cost=cost, limit=25.0)
+        seen.append(lag.value)
+    return seen
+
+
 def test_a_short_second_moment_lets_late_errors_move_lambda_at_full_step():
     """100 iterations of J_c 450 over the limit, then 100 at 25 over: with β₂ = 0.999 the
     early errors still damp the late steps to a sixth of α_λ; with β₂ = 0.9 λ is back near
@@ -123,12 +133,8 @@ def test_a_short_second_moment_lets_late_errors_move_lambda_at_full_step():
     moved = {}
     for beta2 in (0.999, 0.9):
         lag = LagrangeMultiplier(rule="adam", value=0.0, lr=0.035, beta2=beta2, max_value=1e9)
-        for _ in range(100):
-            lag.iteration_step(episode_cost=475.0, limit=25.0)
-        before = lag.value
-        for _ in range(100):
-            lag.iteration_step(episode_cost=50.0, limit=25.0)
-        moved[beta2] = (lag.value - before) / 100
+        _, before, after = _lambda_after_phases(lag, [(475.0, 100), (50.0, 100)])
+        moved[beta2] = (after - before) / 100
     assert moved[0.9] > 0.7 * 0.035
     assert moved[0.999] < 0.2 * 0.035
 
@@ -141,15 +147,10 @@ def test_a_clipped_error_keeps_a_late_small_excess_moving_lambda():
     moved, start = {}, {}
     for clip in (0.0, 1.0):
         lag = LagrangeMultiplier(rule="adam", value=0.0, lr=0.14, error_clip=clip, max_value=1e9)
-        for _ in range(30):
-            lag.iteration_step(episode_cost=625.0, limit=25.0)
-        start[clip] = lag.value
-        for _ in range(100):
-            lag.iteration_step(episode_cost=20.0, limit=25.0)
-        before = lag.value
-        for _ in range(50):
-            lag.iteration_step(episode_cost=28.0, limit=25.0)
-        moved[clip] = (lag.value - before) / 50
+        _, start[clip], before, after = _lambda_after_phases(
+            lag, [(625.0, 30), (20.0, 100), (28.0, 50)]
+        )
+        moved[clip] = (after - before) / 50
     assert start[0.0] == pytest.approx(start[1.0], rel=1e-6)
     assert moved[0.0] < 0.02 * 0.14
     assert moved[1.0] > 0.1 * 0.14
