@@ -185,6 +185,12 @@ class RunConfig:
     def iterations(self) -> int:
         return self.steps // self.steps_per_iteration
 
+    def progress(self, iteration: int) -> float:
+        """The fraction of the run done before iteration ``iteration`` (1-based) trains: what
+        its schedules (the actor's lr decay, the networked learners' steps) read, in every
+        transport."""
+        return (iteration - 1) / self.iterations
+
     def resolved_kappa(self, diameter: int) -> int:
         preset = self.preset_spec.kappa
         if preset == "diameter":

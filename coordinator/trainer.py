@@ -198,7 +198,7 @@ class InprocRunner(BaseRunner):
 
     def train(self) -> dict:
         order = self.draw_order()
-        progress = self.iteration / self.cfg.iterations  # of the iterations before this one
+        progress = self.cfg.progress(self.iteration + 1)
         if self.cfg.preset_spec.networked:
             per_agent = drive_in_process(self.learners, progress)
             for lrn in self.learners:

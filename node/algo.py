@@ -159,12 +159,13 @@ class LagrangeMultiplier:
 
     def iteration_step(self, episode_cost: float, limit: float) -> None:
         limit *= 1 - self.margin
+        in_limits = (episode_cost - limit) / max(limit, 1.0)  # the error in units of d
         if self.rule == "pid":
-            self._pid_step((episode_cost - limit) / max(limit, 1.0))
+            self._pid_step(in_limits)
         elif self.rule == "adam":
             error = episode_cost - limit
             if self.error_clip > 0:
-                error = float(np.clip(error / max(limit, 1.0), -self.error_clip, self.error_clip))
+                error = float(np.clip(in_limits, -self.error_clip, self.error_clip))
             self._adam_step(-error)  # d/dλ of the loss −λ·e
 
     def _pid_step(self, error: float) -> None:

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 
 LAGRANGE_RULES = ("mappo-l", "adam", "pid")
 EPISODE_COSTS = ("episodes", "rate", "window")
-# the actor-update rules of node/update.py (UPDATE_RULES there), by name
 ACTOR_LR_DECAYS = ("constant", "linear")
+# the actor-update rules of node/update.py (UPDATE_RULES there), by name
 UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo", "primal-dual", "safe-dec-pg")
 # rules whose policy is linear in its input (a softmax over a linear map), not an MLP
 LINEAR_POLICY_RULES = ("safe-dec-pg",)
@@ -224,16 +224,15 @@ class LearnerConfig:
                 raise ValueError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
-        if self.actor_lr_decay not in ACTOR_LR_DECAYS:
-            raise ValueError(
-                f"learner.actor_lr_decay {self.actor_lr_decay!r} is unknown; "
-                f"choose one of {', '.join(ACTOR_LR_DECAYS)}"
-            )
-        if self.update not in UPDATE_RULE_NAMES:
-            raise ValueError(
-                f"learner.update {self.update!r} is unknown; "
-                f"choose one of {', '.join(UPDATE_RULE_NAMES)}"
-            )
+        for name, options in (
+            ("actor_lr_decay", ACTOR_LR_DECAYS),
+            ("update", UPDATE_RULE_NAMES),
+        ):
+            if getattr(self, name) not in options:
+                raise ValueError(
+                    f"learner.{name} {getattr(self, name)!r} is unknown; "
+                    f"choose one of {', '.join(options)}"
+                )
         self.lagrange.validate()
         self.trust_region.validate()
         self.cpo.validate()

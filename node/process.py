@@ -176,7 +176,7 @@ class _Node:
         if self.cfg.preset_spec.networked:
             ratio, stats = None, self._networked_update(iteration)
         else:
-            ratio, stats = learner.update_actor(factor, (iteration - 1) / self.cfg.iterations)
+            ratio, stats = learner.update_actor(factor, self.cfg.progress(iteration))
         order, pos = token["order"], token["position"]
         back = {"iteration": iteration, "order": order, "position": pos + 1}
         if token.get("parallel"):  # a simultaneous update: straight back, no factor
@@ -197,7 +197,7 @@ class _Node:
         """This agent's part of a networked update: each phase's values to the agents that
         take them (κ-hop or graph neighbours), theirs back (the learner's ``exchange``)."""
         learner = self.learner
-        update = learner.exchange((iteration - 1) / self.cfg.iterations)
+        update = learner.exchange(self.cfg.progress(iteration))
         on = dict(NETWORKED_PHASES[self.cfg.preset_spec.update])
         phase, data = next(update)
         while True:
@@ -266,12 +266,9 @@ class _Inbox:
     neighbours' peer values by (iteration, phase). While nothing is waiting it runs ``idle``
     (a unit of background work) instead of blocking."""
 
-    def __init__(
-        self, bus: Bus, hood: tuple[int, ...], agent: int, idle=None, cpu: CpuSplit | None = None
-    ):
+    def __init__(self, bus: Bus, hood: tuple[int, ...], agent: int, idle, cpu: CpuSplit):
         self.bus, self.hood = bus, set(hood)
-        self.idle = idle or (lambda: False)
-        self.cpu = cpu or CpuSplit()
+        self.idle, self.cpu = idle, cpu
         self.pending: dict[tuple[int, int], dict[int, dict]] = {}
         self.tokens: dict[int, dict] = {}
         self.agent = agent
