@@ -105,12 +105,15 @@ class LagrangeMultiplier:
       λ ← max(0, λ + α_λ((1−γ)(J_c − d) + mean(r · A_c)));
     - "adam" (SafePO's and OmniSafe's PPO-Lag), per iteration: one Adam step of size α_λ on
       the loss −λ·e (β₁ 0.9, β₂ ``beta2``), then λ projected onto [0, λ_max], where e is
-      J_c − d, or with ``error_clip`` c > 0 the error in units of the limit clipped to ±c;
+      J_c − d;
     - "pid" (Stooke et al., 2020), per iteration, on the error e = (J_c − d)/max(d, 1)
       normalised by the limit: I ← clip(I + e, 0, λ_max/K_i) (no windup either way),
       λ = clip(K_p e + K_i I + K_d max(0, e − e_prev), 0, λ_max).
 
-    Every rule takes d as the tightened limit d·(1 − ``margin``).
+    Every rule takes d as the tightened limit d·(1 − ``margin``). With ``error_clip`` c > 0
+    the adaptive rules step on the error in units of d clipped to ±c, and they scale an
+    error under the target (J_c < d) by ``fall_scale``, so that λ can fall slower than it
+    rises.
     The adaptive rules ("adam", "pid") pair with the advantage (A − λA_c)/(1 + λ)."""
 
     rule: str = "mappo-l"
@@ -124,6 +127,7 @@ class LagrangeMultiplier:
     beta2: float = 0.999
     margin: float = 0.0
     error_clip: float = 0.0
+    fall_scale: float = 1.0
     integral: float = 0.0
     prev_error: float = 0.0
     adam_m: float = 0.0
@@ -145,6 +149,7 @@ class LagrangeMultiplier:
             beta2=cfg.beta2,
             margin=cfg.margin,
             error_clip=cfg.error_clip,
+            fall_scale=cfg.fall_scale,
         )
 
     @property
@@ -160,13 +165,16 @@ class LagrangeMultiplier:
     def iteration_step(self, episode_cost: float, limit: float) -> None:
         limit *= 1 - self.margin
         in_limits = (episode_cost - limit) / max(limit, 1.0)  # the error in units of d
+        if self.error_clip > 0:
+            in_limits = float(np.clip(in_limits, -self.error_clip, self.error_clip))
         if self.rule == "pid":
-            self._pid_step(in_limits)
+            self._pid_step(self._scale_fall(in_limits))
         elif self.rule == "adam":
-            error = episode_cost - limit
-            if self.error_clip > 0:
-                error = float(np.clip(in_limits, -self.error_clip, self.error_clip))
-            self._adam_step(-error)  # d/dλ of the loss −λ·e
+            error = in_limits if self.error_clip > 0 else episode_cost - limit
+            self._adam_step(-self._scale_fall(error))  # d/dλ of the loss −λ·e
+
+    def _scale_fall(self, error: float) -> float:
+        return error * self.fall_scale if error < 0 else error
 
     def _pid_step(self, error: float) -> None:
         ceiling = self.max_value / self.ki if self.ki > 0 else float("inf")

@@ -40,10 +40,14 @@ class LagrangeConfig:
     # adam: the decay of its second moment. 0.999 (torch's, SafePO's) remembers ~1000
     # iterations, so the large errors of a run's start keep damping its late steps
     beta2: float = 0.999
-    # adam: when > 0, the error it steps on is (J_c − d)/d clipped to ±error_clip. Adam's step
-    # is scale-free, so only the clip matters: a start 20× over the limit no longer fills the
-    # second moment, and an error of 0.1·d late in a run still moves λ
+    # adam and pid: when > 0, the error they step on is (J_c − d)/d clipped to ±error_clip.
+    # Adam's step is scale-free, so only the clip matters: a start 20× over the limit no
+    # longer fills the second moment, and an error of 0.1·d late in a run still moves λ
     error_clip: float = 0.0
+    # adam and pid: an error under the target (J_c < d) is multiplied by this. Below the limit
+    # the cost reads 0 for whole stretches while the policy still keeps clear of the wall band,
+    # and a λ that falls as fast as it rises comes back only after the cost has surged
+    fall_scale: float = 1.0
     # every rule moves λ against d·(1 − margin), a tightened limit: an integral rule holds
     # J_c near its target only on average, so a target at d leaves every other window over d
     margin: float = 0.0
@@ -68,6 +72,11 @@ class LagrangeConfig:
                 raise ValueError(f"learner.lagrange.{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.beta2 < 1:
             raise ValueError(f"learner.lagrange.beta2 must lie in [0, 1), got {self.beta2}")
+        if not 0 < self.fall_scale <= 1:
+            raise ValueError(
+                f"learner.lagrange.fall_scale must lie in (0, 1] (the weight of an error under "
+                f"the target), got {self.fall_scale}"
+            )
         if not 0 <= self.margin < 1:
             raise ValueError(
                 f"learner.lagrange.margin must lie in [0, 1) (λ targets d·(1 − margin)), "

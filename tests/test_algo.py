@@ -156,6 +156,20 @@ def test_a_clipped_error_keeps_a_late_small_excess_moving_lambda():
     assert moved[1.0] > 0.1 * 0.14
 
 
+def test_fall_scale_slows_lambdas_fall_and_leaves_its_rise():
+    """30 iterations 24·d over the limit, then 40 at J_c = 0: with fall_scale 0.25 λ rises
+    as before and falls by under half as much (a quarter for pid; Adam's momentum from the
+    rise lasts longer against the smaller errors)."""
+    for rule, extra in (("adam", {"lr": 0.14, "error_clip": 1.0}), ("pid", {"kp": 0.0, "ki": 0.1})):
+        rise, fall = {}, {}
+        for scale in (1.0, 0.25):
+            lag = LagrangeMultiplier(rule=rule, value=0.0, fall_scale=scale, max_value=1e9, **extra)
+            start, top, end = _lambda_after_phases(lag, [(625.0, 30), (0.0, 40)])
+            rise[scale], fall[scale] = top - start, top - end
+        assert rise[0.25] == pytest.approx(rise[1.0], rel=1e-9), rule
+        assert 0 < fall[0.25] < 0.5 * fall[1.0], (rule, fall)
+
+
 def test_lambda_moves_against_the_tightened_limit():
     """With margin 0.5 and d = 25, λ targets 12.5: a J_c of 20 raises λ, 10 lowers it."""
     for cost, rises in ((20.0, True), (10.0, False)):
