@@ -29,6 +29,8 @@ SETTINGS = {
     "learner.lagrange.rule": "pid",
     "learner.lagrange.kp": 1.0,
     "learner.lagrange.ki": 1.0,
+    "learner.lagrange.kd": 0.01,
+    "learner.lagrange.error_clip": 0.0,
     "learner.cost_limit": 0.0,
 }
 

@@ -41,6 +41,11 @@ BASE = {
     "learner.lagrange.rule": "adam",
     "learner.lagrange.lr": 0.035,
     "learner.lagrange.episode_cost": "rate",
+    "learner.lagrange.kp": 0.1,
+    "learner.lagrange.ki": 0.01,
+    "learner.lagrange.kd": 0.01,
+    "learner.lagrange.error_clip": 0.0,
+    "learner.lagrange.fall_scale": 1.0,
 }
 # name -> overrides of BASE. lr5e-4-mb4-std0.3 became the default profile.
 VARIANTS: dict[str, dict] = {

@@ -112,7 +112,9 @@ PRESETS: dict[str, Preset] = {
 # sweep in docs/results.md chose: a smaller σ₀ (std_y_coef 0.3: 0.22), a larger actor lr
 # with minibatches of 1000 samples, and a Lagrangian that enforces the limit. Its rollouts
 # were 250 steps until the 2e6-step runs showed 1000 (the paper's, one episode) holding
-# the limit where 250 did not; λ's step is 4× larger, per 4× longer iteration.
+# the limit where 250 did not; λ's step is 4× larger, per 4× longer iteration. Since
+# 2026-12-17 λ is an integral of the clipped error that falls at a quarter of the rate it
+# rises: over four seeds it ended MAPPO-L on 6x1 at a mean cost of 20 where Adam's ended at 30.
 PROFILES: dict[str, dict] = {
     "paper": {},
     "default": {
@@ -120,7 +122,15 @@ PROFILES: dict[str, dict] = {
         "actor_lr": 5e-4,
         "minibatches": 16,
         "std_y_coef": 0.3,
-        "lagrange": {"rule": "adam", "lr": 0.14, "episode_cost": "window"},
+        "lagrange": {
+            "rule": "pid",
+            "kp": 0.0,
+            "ki": 0.1,
+            "kd": 0.0,
+            "error_clip": 1.0,
+            "fall_scale": 0.25,
+            "episode_cost": "window",
+        },
     },
 }
 

@@ -294,12 +294,13 @@ def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path):
 
 def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch):
     default, paper = small(), small(profile="paper")
-    assert default.profile == "default" and default.learner.lagrange.rule == "adam"
+    assert default.profile == "default" and default.learner.lagrange.rule == "pid"
+    assert (default.learner.lagrange.ki, default.learner.lagrange.fall_scale) == (0.1, 0.25)
     assert default.learner.lagrange.episode_cost == "window"
     assert paper.learner.lagrange.rule == "mappo-l" and paper.learner.lagrange.lr == 1e-7
     assert paper.learner.actor_lr == 9e-5 and default.learner.actor_lr == 5e-4
     assert (paper.learner.std_y_coef, default.learner.std_y_coef) == (0.5, 0.3)
-    assert small(**{"learner.lagrange.rule": "pid"}).learner.lagrange.rule == "pid"
+    assert small(**{"learner.lagrange.rule": "adam"}).learner.lagrange.rule == "adam"
     # a profile sets run settings too, beneath what is given
     bare = {"transport": "inproc", "task": "halfcheetah_2x3"}
     minibatches = [load_config(None, {**bare, "profile": p}).learner.minibatches for p in PROFILES]
