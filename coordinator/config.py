@@ -114,7 +114,7 @@ PRESETS: dict[str, Preset] = {
 # were 250 steps until the 2e6-step runs showed 1000 (the paper's, one episode) holding
 # the limit where 250 did not; λ's step is 4× larger, per 4× longer iteration. Since
 # 2026-12-17 λ is an integral of the clipped error that falls at a quarter of the rate it
-# rises: over four seeds it ended MAPPO-L on 6x1 at a mean cost of 20 where Adam's ended at 30.
+# rises: over four seeds it ended MAPPO-L on 6x1 at a mean cost of 20 where Adam's ended at 29.
 PROFILES: dict[str, dict] = {
     "paper": {},
     "default": {
