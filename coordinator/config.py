@@ -124,12 +124,11 @@ PROFILES: dict[str, dict] = {
         "std_y_coef": 0.3,
         "lagrange": {
             "rule": "pid",
-            "kp": 0.0,
-            "ki": 0.1,
-            "kd": 0.0,
-            "error_clip": 1.0,
-            "fall_scale": 0.25,
             "episode_cost": "window",
+            # a rule's own settings go with the rule the file or --set chose, so that a
+            # run made with `rule = "adam"` loads back as it ran
+            "pid": {"kp": 0.0, "ki": 0.1, "kd": 0.0, "error_clip": 1.0, "fall_scale": 0.25},
+            "adam": {"lr": 0.14},
         },
     },
 }
@@ -427,8 +426,7 @@ def config_from_toml(
     for source in (*layers, PROFILES[profile]):
         for key, value in source.items():
             if key in LEARNER_TABLES:
-                for name, setting in value.items():
-                    tables[key].setdefault(name, setting)
+                _layer_table(tables[key], value)
             else:
                 (merged if key in run_fields else learner).setdefault(key, value)
     cfg = _apply(cfg, merged, "")
@@ -438,6 +436,17 @@ def config_from_toml(
     cfg = replace(cfg, learner=learner_cfg)
     _check_types(cfg)
     return _with_preset_update(cfg, "update" in learner).validate()
+
+
+def _layer_table(table: dict, settings: dict) -> None:
+    """``settings`` beneath ``table``; a nested table in them holds the settings of one
+    rule, and only the rule ``table`` ends up with is laid beneath it."""
+    for name, setting in settings.items():
+        if not isinstance(setting, dict):
+            table.setdefault(name, setting)
+    rule = table.get("rule")
+    for name, setting in (settings.get(rule, {}) if isinstance(rule, str) else {}).items():
+        table.setdefault(name, setting)
 
 
 def _task_settings(name: str) -> dict:
