@@ -301,11 +301,11 @@ def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch):
     assert paper.learner.actor_lr == 9e-5 and default.learner.actor_lr == 5e-4
     assert (paper.learner.std_y_coef, default.learner.std_y_coef) == (0.5, 0.3)
     # a rule's own settings follow the rule chosen: adam gets its step, not pid's clip
-    adam = small(**{"learner.lagrange.rule": "adam"}).learner.lagrange
+    made = small(**{"learner.lagrange.rule": "adam"})
+    adam = made.learner.lagrange
     assert (adam.rule, adam.lr, adam.episode_cost) == ("adam", 0.14, "window")
     assert (adam.error_clip, adam.fall_scale, adam.ki) == (0.0, 1.0, 0.01)
     # a run directory written before fall_scale existed loads as it ran
-    made = small(**{"learner.lagrange.rule": "adam"})
     text = made.to_toml().replace("fall_scale = 1.0\n", "")
     assert "fall_scale" not in text
     assert config_from_toml(text).learner.lagrange == made.learner.lagrange
