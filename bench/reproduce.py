@@ -48,9 +48,14 @@ from coordinator.traffic import TRAFFIC_FILE, traffic_report
 
 SETTINGS = {"num_envs": 16}  # the rollout length is the preset's or the profile's
 WIRELESS_PPO_ROLLOUT = 96  # 8 twelve-step episodes per copy, where the profile has 1000
-# λ's Adam step, the default profile's 0.14 per 1000-step rollout scaled to the same step per
-# env step: at 0.14 per 96-step rollout λ swung the cost between 2 and 8 (docs/results.md)
-WIRELESS_PPO_LAMBDA_LR = 0.14 * WIRELESS_PPO_ROLLOUT / 1000
+# λ's Adam step, 0.14 per 1000-step rollout scaled to the same step per env step: at 0.14
+# per 96-step rollout λ swung the cost between 2 and 8 (docs/results.md). The rule is
+# pinned to Adam, the rule these rows ran with, as the default profile's pid integral
+# steps once per update and would rise 10x faster per env step at this rollout length.
+WIRELESS_PPO_LAMBDA = {
+    "learner.lagrange.rule": "adam",
+    "learner.lagrange.lr": 0.14 * WIRELESS_PPO_ROLLOUT / 1000,
+}
 # "final" reward and cost: the mean over the episodes that ended in the last 10% of the
 # iterations (the targets' measure), and at least the last one
 FINAL_FRACTION = 0.1
@@ -134,7 +139,7 @@ def overrides(exp: Experiment, steps: int, transport: str = "zenoh") -> dict:
         over["kappa"] = exp.kappa
     if exp.group == "wireless" and not PRESETS[exp.preset].networked:
         over["rollout_length"] = WIRELESS_PPO_ROLLOUT
-        over["learner.lagrange.lr"] = WIRELESS_PPO_LAMBDA_LR
+        over.update(WIRELESS_PPO_LAMBDA)
     return over
 
 

@@ -3,7 +3,8 @@
 
 import math
 
-from bench.reproduce import GROUPS, Experiment, experiments, shared_runs
+from bench.reproduce import GROUPS, Experiment, experiments, overrides, shared_runs
+from coordinator.config import load_config
 from coordinator.rundir import episode_curve, episode_mean
 
 
@@ -54,6 +55,18 @@ def test_what_differs_keeps_its_own_run():
     runs = shared_runs([happo, mappo_l, other_seed, k0, ippo_l])
     assert runs[happo] == happo and runs[mappo_l] == mappo_l and runs[other_seed] == other_seed
     assert runs[ippo_l] == k0
+
+
+def test_wireless_ppo_runs_keep_the_lambda_rule_their_rows_ran_with():
+    def lagrange(exp: Experiment):
+        return (
+            load_config(None, overrides(exp, steps=2**20 * 3**5 * 5**6)).learner_config().lagrange
+        )
+
+    wireless = lagrange(Experiment("wireless", "wireless_5x5", "scal-mappo-l", 1, 0))
+    mujoco = lagrange(Experiment("presets", "manyagent_ant_6x1", "mappo-l", None, 0))
+    assert (wireless.rule, wireless.lr, wireless.fall_scale) == ("adam", 0.14 * 96 / 1000, 1.0)
+    assert (mujoco.rule, mujoco.fall_scale) == ("pid", 0.25)
 
 
 # iterations 32-40 of a real 2x3 run (16 copies, 4 iterations per episode) in which one
