@@ -3,7 +3,14 @@
 
 import math
 
-from bench.reproduce import GROUPS, Experiment, experiments, overrides, shared_runs
+from bench.reproduce import (
+    GROUPS,
+    Experiment,
+    experiments,
+    overrides,
+    per_iteration,
+    shared_runs,
+)
 from coordinator.config import load_config
 from coordinator.rundir import episode_curve, episode_mean
 
@@ -59,9 +66,7 @@ def test_what_differs_keeps_its_own_run():
 
 def test_wireless_ppo_runs_keep_the_lambda_rule_their_rows_ran_with():
     def lagrange(exp: Experiment):
-        return (
-            load_config(None, overrides(exp, steps=2**20 * 3**5 * 5**6)).learner_config().lagrange
-        )
+        return load_config(None, overrides(exp, per_iteration(exp))).learner_config().lagrange
 
     wireless = lagrange(Experiment("wireless", "wireless_5x5", "scal-mappo-l", 1, 0))
     mujoco = lagrange(Experiment("presets", "manyagent_ant_6x1", "mappo-l", None, 0))
