@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 LAGRANGE_RULES = ("mappo-l", "adam", "pid")
 EPISODE_COSTS = ("episodes", "rate", "window")
 ACTOR_LR_DECAYS = ("constant", "linear")
+COST_ADVANTAGES = ("normalize", "center")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
 UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo", "primal-dual", "safe-dec-pg")
 # rules whose policy is linear in its input (a softmax over a linear map), not an MLP
@@ -215,6 +216,10 @@ class LearnerConfig:
     huber_delta: float = 10.0
     value_clip: float = 0.2  # how far a value prediction may move per update (0: no clip)
     value_coef: float = 1.0
+    # the cost advantage per batch: "normalize", (A_c − mean)/std as MACPO's MAPPO-L;
+    # "center", A_c − mean as OmniSafe's buffer, so that a batch with little cost does not
+    # blow its critic's noise up to the reward advantage's unit scale
+    cost_advantage: str = "normalize"
     update: str = "ppo-lag"  # the actor-update rule; a preset sets it
     cost_limit: float = 25.0  # on the episode cost (sum of per-step costs over an episode)
     lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)
@@ -235,6 +240,7 @@ class LearnerConfig:
             raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
         for name, options in (
             ("actor_lr_decay", ACTOR_LR_DECAYS),
+            ("cost_advantage", COST_ADVANTAGES),
             ("update", UPDATE_RULE_NAMES),
         ):
             if getattr(self, name) not in options:

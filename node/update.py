@@ -78,16 +78,20 @@ class PPOClip:
     def after_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
         pass
 
-    @staticmethod
     def weights(
-        batch: Batch, factor: np.ndarray | None
+        self, batch: Batch, factor: np.ndarray | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The factor M per sample (1 for the first agent) and the normalised reward and
-        cost advantages."""
+        """The factor M per sample (1 for the first agent), the normalised reward advantage
+        and the cost advantage, normalised or centred (``learner.cost_advantage``)."""
         n = len(batch)
         m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
         adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
-        adv_c = normalize_advantages(torch.as_tensor(batch.cost_advantage, dtype=torch.float32))
+        adv_c = torch.as_tensor(batch.cost_advantage, dtype=torch.float32)
+        adv_c = (
+            normalize_advantages(adv_c)
+            if self.cfg.cost_advantage == "normalize"
+            else adv_c - adv_c.mean()
+        )
         return m, adv_r, adv_c
 
     # the update itself
