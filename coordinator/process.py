@@ -18,6 +18,7 @@ from bus.keys import KeySpace, sender
 from bus.session import Bus, endpoint_of
 from coordinator.cluster import die_with_parent
 from coordinator.config import config_from_toml
+from coordinator.dirs import writable_dir
 from deploy.security import load_fragment
 from simulator.tasks import make_task
 
@@ -91,6 +92,7 @@ def _serve(args: argparse.Namespace, agent: int | None) -> int:
     name = "simulator" if agent is None else f"node {agent}"
     credentials, keyring = (_own(path, agent) for path in (args.credentials, args.keyring))
     try:
+        save_dir = writable_dir(args.save_dir, f"{name}'s --save-dir") if args.save_dir else None
         who = sender("sim") if agent is None else sender("node", agent)
         extra = load_fragment(credentials) if credentials else None
         connect = args.connect
@@ -124,7 +126,6 @@ def _serve(args: argparse.Namespace, agent: int | None) -> int:
                 f"{name}: run {args.run}, task {cfg.task}, connected to {connect}{where}",
                 flush=True,
             )
-            save_dir = Path(args.save_dir) if args.save_dir else None
             if agent is None:
                 from simulator.process import run_simulator
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 from coordinator.config import ConfigError, RunConfig, load_config
+from coordinator.dirs import writable_dir
 from simulator.tasks import TASK_VERSION
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, CURVES_FILE = (
@@ -89,20 +90,19 @@ def load_run_config(run_dir: str | Path) -> tuple[RunConfig, int]:
 class RunDir:
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        (self.path / "logs").mkdir(parents=True, exist_ok=True)
+        writable_dir(self.path / "logs", "the run directory's logs")
         self._writer = None
 
     # ---------------------------------------------------------------- life cycle
 
     @classmethod
     def create(cls, path: str | Path, cfg: RunConfig) -> RunDir:
-        path = Path(path)
-        if path.exists() and any(path.iterdir()):
+        path = writable_dir(path, "run directory")
+        if any(path.iterdir()):
             raise ConfigError(
                 f"run directory {path} already holds files; continue it with "
                 f"`safehop train --resume {path}` or choose another --run-dir"
             )
-        path.mkdir(parents=True, exist_ok=True)
         (path / CONFIG_FILE).write_text(cfg.to_toml())
         return cls(path)
 

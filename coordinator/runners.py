@@ -32,8 +32,6 @@ class LocalClusterRunner(ZenohRunner):
         self.cluster = LocalCluster(self.run_dir.path / "logs")
         common = ["--connect", self.endpoint, "--run", self.keys.run]
         sim_dir, nodes = self.run_dir.path / "sim", self.run_dir.path / "nodes"
-        sim_dir.mkdir(exist_ok=True)
-        nodes.mkdir(exist_ok=True)
         sim = ["sim", *common, "--save-dir", str(sim_dir), *self.credentials_args(SIMULATOR)]
         self.cluster.spawn(SIMULATOR, sim, wrap=self._wrap(SIMULATOR))
         n = self.task.n_agents

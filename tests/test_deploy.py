@@ -8,8 +8,10 @@ import json
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
+from pathlib import Path
 
 import pytest
 import yaml
@@ -137,8 +139,7 @@ def test_a_cluster_over_namespaces_runs_from_the_generated_configs(tmp_path):
         config=config,
     )
     assert main(["deploy", "generate", str(out), "--hosts", str(hosts)]) == 0
-    for sub in ("sim", "nodes"):
-        (state / sub).mkdir(parents=True)
+    assert not state.exists()  # every process makes the directories it writes
     netns.up(prefix, names)
     procs = []
     try:
@@ -160,3 +161,76 @@ def test_a_cluster_over_namespaces_runs_from_the_generated_configs(tmp_path):
     start_run(cfg("inproc", steps=1600), tmp_path / "inproc").run(progress=False)
     expected = deterministic(RunDir(tmp_path / "inproc").read_metrics())
     assert deterministic(RunDir(state / "deploytest").read_metrics()) == expected
+
+
+@pytest.mark.parametrize(
+    "change, said",
+    [
+        (("manyagent_ant_6x1", "walker_9x9"), "task: "),
+        (
+            ('"10.0.0.4"]', '"10.0.0.3"]'),
+            "nodes lists 10.0.0.3 more than once; list each host once",
+        ),
+        (("[hosts]", 'ca_cert = "ca.pem"\nca_key = "ca.key"\n[hosts]'), "is not a file"),
+    ],
+    ids=["unknown-task", "duplicate-host", "missing-key-file"],
+)
+def test_a_bad_hosts_file_gets_one_line_before_anything_is_written(tmp_path, capsys, change, said):
+    out = tmp_path / "out"
+    hosts = write_hosts(
+        tmp_path / "hosts.toml", out, "/var/lib/safehop", "10.0.0.1", "10.0.0.2",
+        ["10.0.0.3", "10.0.0.4"],
+    )  # fmt: skip
+    hosts.write_text(hosts.read_text().replace(*change, 1))
+    assert main(["deploy", "generate", str(out), "--hosts", str(hosts)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert said in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_a_ca_of_your_own_signs_the_certificates_and_its_key_is_not_copied(tmp_path):
+    from cryptography import x509
+
+    from deploy import security
+
+    mine = tmp_path / "mine"
+    security.write_certificates(mine, [], ["localhost"])  # a CA made elsewhere
+    out = tmp_path / "out"
+    hosts = write_hosts(
+        tmp_path / "hosts.toml", out, "/var/lib/safehop", "10.0.0.1", "10.0.0.2", ["10.0.0.3"]
+    )
+    hosts.write_text(
+        hosts.read_text().replace(
+            "[hosts]", 'ca_cert = "mine/ca.pem"\nca_key = "mine/ca.key"\n[hosts]'
+        )
+    )
+    assert main(["deploy", "generate", str(out), "--hosts", str(hosts)]) == 0
+    assert (out / "secrets" / "ca.pem").read_bytes() == (mine / "ca.pem").read_bytes()
+    assert not (out / "secrets" / "ca.key").exists()
+    ca = x509.load_pem_x509_certificate((mine / "ca.pem").read_bytes())
+    node = x509.load_pem_x509_certificate((out / "secrets" / "node_0.pem").read_bytes())
+    node.verify_directly_issued_by(ca)
+
+
+def test_a_process_makes_its_directories_or_names_the_path_and_user(tmp_path):
+    from coordinator.config import ConfigError
+    from coordinator.dirs import writable_dir
+
+    assert writable_dir(tmp_path / "a" / "b", "x").is_dir()
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ConfigError, match=r"--save-dir .*file/sim: cannot create it as user"):
+        writable_dir(tmp_path / "file" / "sim", "--save-dir")
+    # as a user who may not write there, through the CLI: one line, exit 2, nothing made
+    locked = Path(tempfile.mkdtemp())  # under /tmp, which that user may traverse
+    locked.chmod(0o755)
+    cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable]
+    if subprocess.run([*cmd, "-c", "import coordinator"], cwd=ROOT).returncode:
+        skip_loudly(f"uid 65534 cannot run {sys.executable} in {ROOT} (a checkout it cannot read)")
+    cmd += ["-m", "coordinator.cli", "train", "--task", "manyagent_ant_2x3"]
+    cmd += ["--run-dir", str(locked / "run"), "--transport", "inproc", "--no-progress"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert f"run directory {locked / 'run'}: cannot create it as user" in done.stderr
+    assert "uid 65534" in done.stderr and "Permission denied" in done.stderr
+    assert not (locked / "run").exists()
+    locked.rmdir()
