@@ -29,17 +29,20 @@ from __future__ import annotations
 import json
 import shlex
 import tomllib
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field, replace
+from pathlib import Path, PurePosixPath
 
 import yaml
 
 from bus.keys import KeySpace
 from bus.session import SESSION_SETTINGS
 from deploy import security
+from simulator.tasks import TaskError, make_task
 
 K8S_ROUTER = "safehop-router"  # the router's Service name inside the cluster
 CONTAINER_UID = 10001  # the Dockerfile's non-root user (uid = gid), which the containers run as
+CONTAINER_STATE = "/var/lib/safehop"  # the image's state volume, owned by CONTAINER_UID
+STATE_VOLUME = "state"  # the compose file's named volume, mounted at CONTAINER_STATE
 GUIDE = "docs/deploy.md"
 
 
@@ -62,7 +65,13 @@ class Placement:
     state_dir: str = "/var/lib/safehop"
     safehop: str = "safehop"
     image: str = "safehop:latest"
+    ca_cert: str = ""  # mtls: sign with your own certificate authority (both files) ...
+    ca_key: str = ""  # ... instead of a new one; its key is read, never copied
     config: dict = field(default_factory=dict)
+
+    @property
+    def ca(self) -> tuple[Path, Path] | None:
+        return (Path(self.ca_cert), Path(self.ca_key)) if self.ca_cert else None
 
     def node_host(self, i: int) -> str:
         return self.nodes[i % len(self.nodes)]
@@ -96,7 +105,33 @@ def read_hosts(path: str | Path) -> Placement:
         raise DeployError(f"hosts file {path}: {err}") from None
     if place.secure not in security.MODES:
         raise DeployError(f"hosts file {path}: secure must be one of {security.MODES}")
+    for attr in ("ca_cert", "ca_key"):  # relative to the hosts file
+        if getattr(place, attr):
+            setattr(place, attr, str(Path(path).parent / getattr(place, attr)))
+    _check_placement(place, f"hosts file {path}")
     return place
+
+
+def _check_placement(place: Placement, where: str) -> None:
+    """What would make the generated files fail on the hosts, said before any is written."""
+    try:
+        make_task(place.task)
+    except TaskError as err:
+        raise DeployError(f"{where}: task: {err}") from None
+    twice = sorted({n for n in place.nodes if place.nodes.count(n) > 1})
+    if twice:
+        raise DeployError(
+            f"{where}: nodes lists {', '.join(twice)} more than once; list each host once "
+            "(node i runs on nodes[i % len(nodes)], so a host may run several nodes)"
+        )
+    if bool(place.ca_cert) != bool(place.ca_key):
+        raise DeployError(f"{where}: give both ca_cert and ca_key, or neither")
+    if place.ca and place.secure != "mtls":
+        raise DeployError(f'{where}: ca_cert and ca_key sign certificates: set secure = "mtls"')
+    for key, file in (("ca_cert", place.ca_cert), ("ca_key", place.ca_key)):
+        if file and not Path(file).is_file():
+            what = "certificate" if key == "ca_cert" else "private key"
+            raise DeployError(f"{where}: {key} {file} is not a file; give your CA's {what}")
 
 
 def generate(
@@ -185,7 +220,7 @@ def _security(place, out: Path, names, keys, hoods, links) -> tuple[dict, dict[s
         router = security.usrpwd_router(secrets)
     else:
         hosts = sorted({place.router, K8S_ROUTER, "localhost", "127.0.0.1"})
-        subjects = security.write_certificates(secrets, names, hosts)
+        subjects = security.write_certificates(secrets, names, hosts, ca=place.ca)
         router = security.mtls_router(secrets)
     router["access_control"] = security.access_control(keys, hoods, subjects, links)
     coordinator = security.write_keyrings(secrets, keys, hoods, links)
@@ -256,7 +291,7 @@ def _systemd(place: Placement, out: Path, names: list[str]) -> list[Path]:
                 # a killed process is started again and rejoins (crash recovery)
                 f"Restart={restart}",
                 "RestartSec=2",
-                "StateDirectory=safehop",
+                *_state_directory(place.state_dir),
                 "",
                 "[Install]",
                 "WantedBy=multi-user.target",
@@ -267,13 +302,22 @@ def _systemd(place: Placement, out: Path, names: list[str]) -> list[Path]:
     return written
 
 
+def _state_directory(state_dir: str) -> list[str]:
+    """systemd makes a state directory under /var/lib itself; elsewhere the processes
+    make theirs (coordinator/dirs.py)."""
+    parts = PurePosixPath(state_dir).parts
+    if parts[:3] == ("/", "var", "lib") and len(parts) > 3:
+        return [f"StateDirectory={'/'.join(parts[3:])}"]
+    return []
+
+
 def _compose(place: Placement, names: list[str]) -> str:
-    """All processes on one Docker host (host networking: the configs' addresses hold)."""
-    cmds = commands(place, len(names) - 1)
-    volumes = [
-        f"{place.install_dir}:{place.install_dir}:ro",
-        f"{place.state_dir}:{place.state_dir}",
-    ]
+    """All processes on one Docker host (host networking: the configs' addresses hold).
+    The state lives in the compose project's named volume at the image's own state
+    directory, which the engine creates owned by the image's user: nothing to make by hand
+    on the host."""
+    cmds = commands(replace(place, state_dir=CONTAINER_STATE), len(names) - 1)
+    volumes = [f"{place.install_dir}:{place.install_dir}:ro", f"{STATE_VOLUME}:{CONTAINER_STATE}"]
     services = {}
     for name in ["coordinator", *names]:
         services[name.replace("_", "-")] = {
@@ -286,7 +330,13 @@ def _compose(place: Placement, names: list[str]) -> str:
             "restart": "no" if name == "coordinator" else "on-failure",
             **({} if name == "coordinator" else {"depends_on": ["coordinator"]}),
         }
-    return yaml.safe_dump({"name": f"safehop-{place.run}", "services": services}, sort_keys=False)
+    compose = {"name": compose_project(place), "services": services, "volumes": {STATE_VOLUME: {}}}
+    return yaml.safe_dump(compose, sort_keys=False)
+
+
+def compose_project(place: Placement) -> str:
+    """The compose project's name; its state volume is ``<project>_state``."""
+    return f"safehop-{place.run}".lower()
 
 
 def _kubernetes(place: Placement, out: Path, names: list[str]) -> str:
@@ -406,7 +456,7 @@ def _placement(place: Placement, names: list[str]) -> str:
     ]
     for name in names:
         lines.append(f"  {place.host_of(name)}: systemctl start safehop-{name.replace('_', '-')}")
-    if place.secure == "mtls":
+    if place.secure == "mtls" and place.ca is None:
         lines.append("secrets/ca.key signs certificates: keep it off the hosts")
     lines.append(f"guide: {GUIDE}")
     return "\n".join(lines) + "\n"

@@ -187,11 +187,16 @@ def usrpwd_router(directory: Path) -> dict:
 
 
 def write_certificates(
-    directory: Path, names: list[str], hosts: list[str], days: int = 30
+    directory: Path,
+    names: list[str],
+    hosts: list[str],
+    days: int = 30,
+    ca: tuple[Path, Path] | None = None,
 ) -> dict[str, dict]:
-    """A certificate authority, a server certificate for the router (valid for ``hosts``)
-    and a client certificate per process whose common name is its subject; one client
-    fragment per process. Returns the ACL subjects."""
+    """A certificate authority (or ``ca``: the certificate and key files of one of your
+    own, whose key is then not copied), a server certificate for the router (valid for
+    ``hosts``) and a client certificate per process whose common name is its subject; one
+    client fragment per process. Returns the ACL subjects."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -227,9 +232,14 @@ def write_certificates(
         )
         (directory / f"{stem}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_cert = issue("safehop-ca", ca_key, None, ca_key, ca=True)
-    save(CA, ca_key, ca_cert)
+    if ca is None:
+        ca_key = ec.generate_private_key(ec.SECP256R1())
+        ca_cert = issue("safehop-ca", ca_key, None, ca_key, ca=True)
+        save(CA, ca_key, ca_cert)
+    else:
+        ca_cert = x509.load_pem_x509_certificate(Path(ca[0]).read_bytes())
+        ca_key = serialization.load_pem_private_key(Path(ca[1]).read_bytes(), password=None)
+        (directory / f"{CA}.pem").write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
     router_key = ec.generate_private_key(ec.SECP256R1())
     save(
         ROUTER,
