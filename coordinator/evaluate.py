@@ -22,6 +22,11 @@ GL_HELP = (
     "offscreen rendering needs a GL backend: MUJOCO_GL=egl (libegl1 with Mesa, works "
     "without a GPU) or MUJOCO_GL=osmesa (apt install libosmesa6)"
 )
+VIDEO_HELP = (
+    "--video needs the video extra, which this install lacks: pip install 'safehop[video]' "
+    "(in a checkout ./setup.sh has it), or the image's video target (docker build --target "
+    "video)"
+)
 BOOTSTRAP_SAMPLES = 10_000
 # metres from the tracked torso (the floor and walls make the model's extent useless)
 CAMERA_DISTANCE = 6.0
@@ -146,8 +151,12 @@ class _Recorder:
     """Renders copy 0 with a camera that follows its first torso, into an MP4."""
 
     def __init__(self, env: MujocoVecEnv, path: str | Path, size: tuple[int, int]):
-        import imageio
         import mujoco
+
+        try:
+            import imageio
+        except ImportError:
+            raise ConfigError(VIDEO_HELP) from None
 
         self.env, self.mujoco = env, mujoco
         try:

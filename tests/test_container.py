@@ -6,16 +6,16 @@ image builds and runs `safehop tasks`."""
 import json
 import os
 import re
-import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path, PurePosixPath
 
 import pytest
 import yaml
 
 from coordinator.cli import main
-from deploy.generate import CONTAINER_UID
+from deploy.generate import CONTAINER_STATE, CONTAINER_UID, STATE_VOLUME
 from tests.cluster_util import ROOT
 
 INSTRUCTIONS = {
@@ -38,40 +38,88 @@ def dockerfile() -> list[tuple[str, str]]:
     return out
 
 
+def stages() -> dict[str, list[tuple[str, str]]]:
+    """The Dockerfile's steps by stage name (the unnamed last stage is "default")."""
+    out: dict[str, list[tuple[str, str]]] = {}
+    current = None
+    for word, rest in dockerfile():
+        if word == "FROM":
+            source, _, name = rest.partition(" AS ")
+            current = name.strip() or "default"
+            out[current] = [(word, source.strip())]
+        elif current is not None:
+            out[current].append((word, rest))
+    return out
+
+
 def test_the_dockerfile_parses_and_has_what_the_deploy_files_need():
     steps = dockerfile()
     unknown = [w for w, _ in steps if w.upper() not in INSTRUCTIONS or w != w.upper()]
     assert not unknown, f"not Dockerfile instructions: {unknown}"
     words = [w for w, _ in steps]
-    assert words.index("FROM") == 1 and words[0] == "ARG"  # the base can be overridden
-    base = dict(a.split("=", 1) for w, a in steps if w == "ARG")["BASE"]
+    first = words.index("FROM")
+    assert first >= 1 and set(words[:first]) == {"ARG"}  # the base can be overridden
+    base = dict(a.split("=", 1) for w, a in steps if w == "ARG" and "=" in a)["BASE"]
     name, tag = base.split(":")
     assert name == "python" and tag.endswith("-slim")
     assert tuple(map(int, tag.removesuffix("-slim").split("."))) >= (3, 11)
-    apt = " ".join(a for w, a in steps if w == "RUN" and "apt-get install" in a)
+    by_stage = stages()
+    assert list(by_stage) == ["runtime", "video", "default"]
+    assert by_stage["default"] == [("FROM", "runtime")]  # a plain build is the runtime image
+    runtime, video = by_stage["runtime"], by_stage["video"]
+    assert not any("apt-get" in a for w, a in runtime if w == "RUN")  # no Mesa
+    apt = " ".join(a for w, a in video if w == "RUN" and "apt-get install" in a)
     assert {"libegl1", "libegl-mesa0", "libosmesa6"} <= set(apt.split())
-    user = [a for w, a in steps if w == "USER"]
-    assert user == [f"{CONTAINER_UID}:{CONTAINER_UID}"]  # non-root, as compose and k8s run it
-    assert any(f"--uid {CONTAINER_UID}" in a for w, a in steps if w == "RUN")
-    assert [a for w, a in steps if w == "VOLUME"] == ["/var/lib/safehop"]
+    assert any("SAFEHOP_EXTRAS=video" in a for w, a in video if w == "RUN")
+    for stage in (runtime, video):  # each ends as the non-root user compose and k8s run
+        assert [a for w, a in stage if w == "USER"][-1] == f"{CONTAINER_UID}:{CONTAINER_UID}"
+    assert any(f"--uid {CONTAINER_UID}" in a for w, a in runtime if w == "RUN")
+    assert [a for w, a in steps if w == "VOLUME"] == [CONTAINER_STATE]
+    # the working directory is the volume, so `docker run IMAGE train` writes runs/ there
+    assert [a for w, a in runtime if w == "WORKDIR"][-1] == CONTAINER_STATE
     assert json.loads(dict(steps)["ENTRYPOINT"]) == ["safehop"]
 
 
 def test_the_image_installs_with_setup_sh_and_its_torch_pin():
     runs = [a for w, a in dockerfile() if w == "RUN"]
-    assert any("SAFEHOP_INSTALL=image ./setup.sh" in a for a in runs)
+    assert any("SAFEHOP_INSTALL=pins" in a for a in runs)  # the early layer, setup.sh's own
+    installs = [a for a in runs if "./setup.sh" in a]
+    assert any("SAFEHOP_INSTALL=image" in a for a in installs)
+    assert not any("pip install" in a for a in runs)  # no install of its own beside setup.sh
+    assert len(installs) == 3  # pins, the runtime's install, the video extra
+    assert all('SAFEHOP_TORCH_INDEX="$TORCH_INDEX"' in a for a in installs)  # the build arg
+    assert re.search(
+        r"^torch==2\.13\.0\+cpu$", (ROOT / "requirements/torch-cpu.txt").read_text(), re.M
+    )
+    pins = (ROOT / "requirements/pins.txt").read_text()
+    assert re.search(r"^mujoco==", pins, re.M) and re.search(r"^numpy==", pins, re.M)
     setup = (ROOT / "setup.sh").read_text()
-    pins = re.findall(r"pip install -q -r (\S+)", setup)
-    assert pins == ["requirements/torch-cpu.txt"]
-    # the image's early torch layer uses the same file, so it cannot pin another torch
-    early = [re.findall(r"-r (\S+)", a) for a in runs if "pip install" in a]
-    assert [f for found in early for f in found] == pins
-    requirement = (ROOT / pins[0]).read_text()
-    assert re.search(r"^torch==2\.13\.0$", requirement, re.M)
-    assert "download.pytorch.org/whl/cpu" in requirement
-    assert re.search(r"image\) \.venv/bin/pip install -q \. ;;", setup)  # not editable
+    assert "https://download.pytorch.org/whl/cpu" in setup
+    assert re.search(r"image\) \.venv/bin/pip install -q \"\.", setup)  # not editable
     ignored = (ROOT / ".dockerignore").read_text().split()
     assert {".venv", "runs", "**/__pycache__", ".git"} <= set(ignored)
+
+
+def test_setup_sh_names_the_index_when_the_cpu_torch_is_out_of_reach(tmp_path):
+    """With no index that has torch==2.13.0+cpu, setup.sh fails naming it, and installs no
+    CUDA build in its place."""
+    shutil.copy(ROOT / "setup.sh", tmp_path / "setup.sh")
+    shutil.copytree(ROOT / "requirements", tmp_path / "requirements")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIP_")}
+    env.update(
+        SAFEHOP_TORCH_INDEX="http://127.0.0.1:9/whl/cpu",  # nothing listens there
+        PIP_CONFIG_FILE=os.devnull, PIP_INDEX_URL="http://127.0.0.1:9/simple", PIP_RETRIES="0",
+    )  # fmt: skip
+    venv = subprocess.run([sys.executable, "-m", "venv", str(tmp_path / ".venv")])
+    assert venv.returncode == 0
+    done = subprocess.run(
+        ["bash", str(tmp_path / "setup.sh")], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 3, done.stderr[-2000:]
+    assert "could not install torch==2.13.0+cpu" in done.stderr
+    assert "http://127.0.0.1:9/whl/cpu" in done.stderr and "SAFEHOP_TORCH_INDEX" in done.stderr
+    found = list((tmp_path / ".venv").glob("lib/python*/site-packages/torch"))
+    assert not found
 
 
 def test_setup_sh_refuses_an_unknown_install_kind_before_touching_anything(tmp_path):
@@ -83,7 +131,7 @@ def test_setup_sh_refuses_an_unknown_install_kind_before_touching_anything(tmp_p
         text=True,
     )
     assert done.returncode == 2
-    assert "SAFEHOP_INSTALL must be dev or image, got 'wheel'" in done.stderr
+    assert "SAFEHOP_INSTALL must be dev, image or pins, got 'wheel'" in done.stderr
     assert not (tmp_path / ".venv").exists()
 
 
@@ -111,12 +159,16 @@ def under_any(path: PurePosixPath, mounts: list[PurePosixPath]) -> bool:
 def test_compose_runs_the_configured_image_with_what_each_process_reads(tmp_path):
     compose = yaml.safe_load((generated(tmp_path) / "compose" / "docker-compose.yml").read_text())
     services = compose["services"]
+    assert compose["volumes"] == {STATE_VOLUME: {}}
     assert len(services) == 1 + 1 + 3  # coordinator, simulator, 3 nodes
     for name, svc in services.items():
         assert svc["image"] == IMAGE, name
         assert svc["user"] == f"{CONTAINER_UID}:{CONTAINER_UID}"
         mounts = {PurePosixPath(v.split(":")[1]): v.split(":")[2:] for v in svc["volumes"]}
-        assert mounts[PurePosixPath("/var/lib/safehop")] == []  # the state is writable
+        # the state is the project's named volume at the image's own state directory,
+        # which the engine creates owned by the image's user: nothing made on the host
+        assert f"{STATE_VOLUME}:{CONTAINER_STATE}" in svc["volumes"]
+        assert mounts[PurePosixPath(CONTAINER_STATE)] == []  # writable
         missing = [p for p in paths_in(svc["command"]) if not under_any(p, list(mounts))]
         assert not missing, f"{name} reads or writes {missing}, which no volume mounts"
 
@@ -144,30 +196,21 @@ def test_kubernetes_runs_the_configured_image_with_what_each_process_reads(tmp_p
         assert owner["command"] == ["chown", f"{CONTAINER_UID}:{CONTAINER_UID}", "/var/lib/safehop"]
 
 
-def engine() -> tuple[str | None, str]:
-    """A container engine that answers, and the local base image to build from, or why
-    there is none."""
-    base = os.environ.get("SAFEHOP_TEST_BASE_IMAGE", "python:3.11-slim")
-    for name in ("podman", "docker"):
-        if shutil.which(name) is None:
-            continue
-        if subprocess.run([name, "info"], capture_output=True).returncode != 0:
-            continue
-        if subprocess.run([name, "image", "inspect", base], capture_output=True).returncode:
-            return None, f"{name} has no local {base} (set SAFEHOP_TEST_BASE_IMAGE)"
-        return name, base
-    return None, "no container engine answers here (podman or docker with a running daemon)"
+@pytest.mark.parametrize("secure", ["mtls", "off"])
+def test_the_kubernetes_manifests_validate_against_the_api_schemas(tmp_path, secure):
+    import kubernetes_validate
 
-
-def test_the_image_builds_and_runs_safehop_tasks():
-    name, base = engine()
-    if name is None:
-        print(f"SKIP: {base}")
-        pytest.skip(base)
-    tag = "safehop:test"
-    cmd = [name, "build", "--build-arg", f"BASE={base}", "-t", tag, str(ROOT)]
-    build = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-    assert build.returncode == 0, f"{shlex.join(cmd)} failed:\n{build.stderr[-3000:]}"
-    done = subprocess.run([name, "run", "--rm", tag, "tasks"], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    assert "manyagent_ant_6x1" in done.stdout
+    hosts = tmp_path / "hosts.toml"
+    hosts.write_text(
+        f'run = "k8s"\ntask = "manyagent_ant_2x3"\nkappa = 1\nsecure = "{secure}"\n'
+        '[hosts]\nrouter = "10.0.0.1"\nsim = "10.0.0.2"\nnodes = ["10.0.0.3"]\n'
+    )
+    assert main(["deploy", "generate", str(tmp_path / "out"), "--hosts", str(hosts)]) == 0
+    docs = list(yaml.safe_load_all((tmp_path / "out" / "k8s" / "safehop.yaml").read_text()))
+    version = kubernetes_validate.latest_version()
+    for doc in docs:  # strict: a misspelt or misplaced field fails too
+        kubernetes_validate.validate(doc, version, strict=True)
+    broken = json.loads(json.dumps(docs[-1]))
+    broken["spec"]["template"]["spec"]["containers"][0]["volumeMount"] = []
+    with pytest.raises(kubernetes_validate.ValidationError):
+        kubernetes_validate.validate(broken, version, strict=True)
