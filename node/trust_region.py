@@ -90,6 +90,7 @@ class HATRPO(PPOClip):
     ) -> tuple[np.ndarray, dict]:
         """One trust-region step on the whole batch (no optimiser, no minibatches)."""
         tr = self.cfg.trust_region
+        self.before_epochs(batch, lagrange)
         m, adv_r, adv_c = self.weights(batch, factor)
         adv = self.advantage(adv_r, adv_c, lagrange)
         params = list(actor.parameters())
@@ -119,7 +120,6 @@ class HATRPO(PPOClip):
             set_flat(actor, start)
             kl, improve = 0.0, 0.0
         self.after_minibatch(batch, self._ratio(actor, batch), adv_c, lagrange)
-        self.after_epochs(batch, lagrange)
         with torch.no_grad():
             entropy = float(actor.entropy(batch.obs))
         stats = {

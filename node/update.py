@@ -75,7 +75,7 @@ class PPOClip:
     ) -> None:
         pass
 
-    def after_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
+    def before_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
         pass
 
     def weights(
@@ -107,6 +107,7 @@ class PPOClip:
         """Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's
         M) and the update's statistics."""
         cfg = self.cfg
+        self.before_epochs(batch, lagrange)
         m, adv_r, adv_c = self.weights(batch, factor)
         params = list(actor.parameters())
         stats = []
@@ -124,7 +125,6 @@ class PPOClip:
             self.after_minibatch(batch, ratio, adv_c[idx], lagrange)
             kl = (batch.logp[idx] - logp.detach()).mean()
             stats.append(torch.stack([loss.detach(), entropy.detach(), kl]))
-        self.after_epochs(batch, lagrange)
         with torch.no_grad():
             logp = actor.log_prob(batch.obs, batch.actions)
             new_ratio = torch.exp(logp - batch.logp).numpy().astype(np.float64)
@@ -134,8 +134,11 @@ class PPOClip:
 
 class PPOLagrangian(PPOClip):
     """PPO-clip on the Lagrangian advantage, with λ moved by its rule
-    (``learner.lagrange.rule``) after each minibatch and after the epochs: A − λ·A_c under
-    MAPPO-L's rule, (A − λ·A_c)/(1 + λ) under the adaptive ones, whose λ can grow large."""
+    (``learner.lagrange.rule``): A − λ·A_c under MAPPO-L's rule, which steps λ after each
+    minibatch; (A − λ·A_c)/(1 + λ) under the adaptive ones, whose λ can grow large and
+    which step it once per iteration on this rollout's J_c before the actor's epochs (as
+    OmniSafe's PPOLag does), so that the actor weighs the cost of the rollout it learns
+    from."""
 
     name = "ppo-lag"
 
@@ -151,7 +154,7 @@ class PPOLagrangian(PPOClip):
         ratio_cost = float((ratio.detach() * cost).mean())
         lagrange.minibatch_step(batch.episode_cost, self.cfg.cost_limit, ratio_cost)
 
-    def after_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
+    def before_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
         lagrange.iteration_step(batch.episode_cost, self.cfg.cost_limit)
 
 

@@ -103,3 +103,39 @@ def test_centred_cost_advantage_keeps_its_scale_so_a_costless_batch_weighs_littl
     torch.testing.assert_close(cost_c / cost_c.std(), cost_n, atol=1e-4, rtol=1e-4)
     with pytest.raises(ValueError, match="learner.cost_advantage 'raw' is unknown"):
         LearnerConfig(cost_advantage="raw").validate()
+
+
+class _Seen(PPOLagrangian):
+    """PPO-Lagrangian that records the λ each minibatch's advantage is weighed with."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.lambdas = []
+
+    def advantage(self, reward, cost, lagrange):
+        self.lambdas.append(lagrange.value)
+        return super().advantage(reward, cost, lagrange)
+
+
+@pytest.mark.parametrize("rule", [PPOLagrangian, HATRPO])
+def test_an_adaptive_lambda_moves_on_this_rollouts_cost_before_the_actor_learns(rule):
+    """The actor of an iteration weighs the cost with λ stepped on J_c of the same rollout
+    (OmniSafe's order), not with the previous rollout's λ."""
+    seen_cls = type("Seen", (_Seen, rule), {}) if rule is HATRPO else _Seen
+    seen = seen_cls(LearnerConfig())
+    lagrange = LagrangeMultiplier("pid", value=0.0)
+    _run(seen, lagrange)  # J_c = 40 over the limit of 25
+    expected = LagrangeMultiplier("pid", value=0.0)
+    expected.iteration_step(40.0, LearnerConfig().cost_limit)
+    assert expected.value > 0
+    assert seen.lambdas and set(seen.lambdas) == {expected.value}
+    assert lagrange.value == expected.value  # one step per iteration, not a second after
+
+
+def test_mappo_l_keeps_its_per_minibatch_step_after_each_minibatch():
+    seen = _Seen(LearnerConfig())
+    lagrange = LagrangeMultiplier("mappo-l", value=1.0, lr=0.5)
+    _run(seen, lagrange)
+    assert seen.lambdas[0] == 1.0  # the first minibatch sees λ₀
+    assert len(set(seen.lambdas)) == len(seen.lambdas)  # a new λ for every minibatch
+    assert lagrange.value != seen.lambdas[-1]  # and a step after the last one
