@@ -215,6 +215,9 @@ class LearnerConfig:
     std_y_coef: float = 0.5
     huber_delta: float = 10.0
     value_clip: float = 0.2  # how far a value prediction may move per update (0: no clip)
+    # the cost critic's own: clipped at ±0.2 of its old value, a prediction climbs about
+    # 0.2σ per iteration into a region of new cost, and the cost advantage lags a surge
+    cost_value_clip: float = 0.2
     value_coef: float = 1.0
     # the cost advantage per batch: "normalize", (A_c − mean)/std as MACPO's MAPPO-L;
     # "center", A_c − mean as OmniSafe's buffer, so that a batch with little cost does not
@@ -229,7 +232,10 @@ class LearnerConfig:
     dec_pg: DecPGConfig = field(default_factory=DecPGConfig)
 
     def validate(self) -> None:
-        positive = ("actor_lr", "critic_lr", "gamma", "max_grad_norm", "std_x_coef", "std_y_coef")
+        positive = (
+            "actor_lr", "critic_lr", "gamma", "max_grad_norm", "std_x_coef", "std_y_coef",
+            "value_clip", "cost_value_clip",
+        )  # fmt: skip
         for name in positive:
             if getattr(self, name) < 0:
                 raise ValueError(f"learner.{name} must be >= 0, got {getattr(self, name)}")

@@ -263,20 +263,28 @@ class Learner:
         def tensor(x: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(x, dtype=torch.float32)
 
+        cfg = self.cfg
         critics = (
-            (self.critic, self.critic_opt, tensor(batch.reward_return), tensor(batch.reward_value)),
+            (
+                self.critic,
+                self.critic_opt,
+                tensor(batch.reward_return),
+                tensor(batch.reward_value),
+                cfg.value_clip,
+            ),
             (
                 self.cost_critic,
                 self.cost_critic_opt,
                 tensor(batch.cost_return),
                 tensor(batch.cost_value),
+                cfg.cost_value_clip,
             ),
         )
         for idx in self._minibatches(len(batch), self.critic_rng):
             obs = batch.obs[idx]
             losses = []
-            for net, opt, target, anchor in critics:
-                loss = self._value_loss(net(obs).squeeze(-1), target[idx], anchor[idx])
+            for net, opt, target, anchor, clip in critics:
+                loss = self._value_loss(net(obs).squeeze(-1), target[idx], anchor[idx], clip)
                 opt.zero_grad()
                 (self.cfg.value_coef * loss).backward()
                 nn.utils.clip_grad_norm_(net.parameters(), self.cfg.max_grad_norm, foreach=True)
@@ -285,10 +293,10 @@ class Learner:
             self._critic_losses.append(torch.stack(losses))
             yield
 
-    def _value_loss(self, pred: torch.Tensor, target: torch.Tensor, anchor: torch.Tensor):
-        """Huber loss, clipped as in MAPPO: the prediction may move at most ``value_clip``
+    def _value_loss(self, pred, target, anchor, clip: float) -> torch.Tensor:
+        """Huber loss, clipped as in MAPPO: the prediction may move at most ``clip``
         (normalised units) from its value at collection before the loss stops rewarding it."""
-        delta, clip = self.cfg.huber_delta, self.cfg.value_clip
+        delta = self.cfg.huber_delta
         loss = nn.functional.huber_loss(pred, target, reduction="none", delta=delta)
         if clip > 0:
             clipped = anchor + (pred - anchor).clamp(-clip, clip)

@@ -243,3 +243,22 @@ print(sorted(m for m in ("torch._dynamo", "sympy") if m in sys.modules))
         [sys.executable, "-c", script], capture_output=True, text=True, check=True
     ).stdout
     assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_the_cost_critic_has_its_own_value_clip():
+    """cost_value_clip moves the cost critic only: 0 lets its prediction follow a new cost
+    at once, the reward critic keeps learning under value_clip as before."""
+
+    def critics(**over) -> tuple[np.ndarray, np.ndarray]:
+        learner, _ = _filled(cfg=LearnerConfig(minibatches=4, **over))
+        learner.update_critics()
+        flat = lambda net: torch.cat([p.detach().flatten() for p in net.parameters()]).numpy()  # noqa: E731
+        return flat(learner.critic), flat(learner.cost_critic)
+
+    reward, cost = critics()
+    reward_off, cost_off = critics(cost_value_clip=0.0)
+    np.testing.assert_array_equal(reward, reward_off)
+    assert not np.array_equal(cost, cost_off)
+    np.testing.assert_array_equal(cost, critics(cost_value_clip=0.2)[1])  # the default
+    with pytest.raises(ValueError, match="learner.cost_value_clip must be >= 0"):
+        LearnerConfig(cost_value_clip=-1.0).validate()
