@@ -118,8 +118,8 @@ def evaluate(
         "preset": cfg.preset,
         "episodes": episodes,
         "policy": "stochastic" if stochastic else "mean action",
-        "reward": _summary(reward, rng),
-        "cost": _summary(cost.mean(axis=1), rng),
+        "reward": bootstrap_mean(reward, rng),
+        "cost": bootstrap_mean(cost.mean(axis=1), rng),
         "cost_per_agent": [float(c) for c in cost.mean(axis=0)],
         "trained_on_task_version": pol.task_version,
         "evaluated_on_task_version": TASK_VERSION,
@@ -137,7 +137,7 @@ def _act(pol: Policies, states: list[np.ndarray], stochastic: bool, gen) -> list
     return actions
 
 
-def _summary(values: np.ndarray, rng: np.random.Generator) -> dict:
+def bootstrap_mean(values: np.ndarray, rng: np.random.Generator) -> dict:
     """Mean and 95% percentile-bootstrap interval."""
     mean = float(values.mean())
     if len(values) < 2:

@@ -133,3 +133,29 @@ def test_report_finds_every_seed_on_disk(tmp_path):
         (tmp_path / name).mkdir()
     (tmp_path / "stray-s3").touch()  # a file, not a run
     assert seeds_done(tmp_path) == {0, 12}
+
+
+def test_the_seeds_table_evaluates_each_final_policy_and_bounds_the_mean(tmp_path):
+    """bench.seeds: one row per run with its final-10% numbers and the deterministic
+    evaluation of its last checkpoint; the mean over runs with a bootstrap interval."""
+    from bench.seeds import markdown, seed_row, setting_summary
+    from coordinator.evaluate import evaluate
+    from coordinator.runners import start_run
+    from tests.cluster_util import cfg
+
+    dirs = []
+    for seed in (0, 1):
+        run = cfg("inproc", seed=seed, steps=800, **{"learner.cost_limit": 0.5})
+        start_run(run, tmp_path / f"s{seed}").run(progress=False)
+        dirs.append(tmp_path / f"s{seed}")
+    rows = [seed_row(d, episodes=4) for d in dirs]
+    assert [r["seed"] for r in rows] == [0, 1] and rows[0]["reward"] != rows[1]["reward"]
+    judged = evaluate(dirs[1], 4, seed=12345, num_envs=4)
+    assert rows[1]["eval_cost"] == judged["cost"]["mean"]  # the mean-action evaluation
+    summary = setting_summary(rows)
+    lo, hi = summary["reward"]["ci95"]
+    assert lo <= summary["reward"]["mean"] <= hi
+    assert summary["reward"]["mean"] == (rows[0]["reward"] + rows[1]["reward"]) / 2
+    assert summary["over"] == sum(r["cost"] > 0.5 for r in rows)
+    lines = markdown(rows, summary)
+    assert len(lines) == 2 + 2 + 2 and lines[-1].startswith("| over 0.5 |")
