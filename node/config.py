@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-LAGRANGE_RULES = ("mappo-l", "adam", "pid")
+from node.lagrange import LAGRANGE_RULES
+
 EPISODE_COSTS = ("episodes", "rate", "window")
 ACTOR_LR_DECAYS = ("constant", "linear")
 COST_ADVANTAGES = ("normalize", "center")
@@ -31,7 +32,7 @@ class LagrangeConfig:
     """λ of the Lagrangian rule ([learner.lagrange]; docs/algorithm.md). Defaults are
     MAPPO-L's: its per-minibatch rule with α_λ = 1e-7, J_c over the episodes that ended."""
 
-    rule: str = "mappo-l"  # "mappo-l", "adam" or "pid"
+    rule: str = "mappo-l"  # node/lagrange.py's LAGRANGE_RULES: "mappo-l", "adam" or "pid"
     init: float = 0.78  # λ₀
     lr: float = 1e-7  # mappo-l: α_λ per minibatch; adam: the step size per iteration
     kp: float = 0.1  # pid gains, on the error normalised by the limit

@@ -16,8 +16,9 @@ from torch import nn
 
 from node import optim
 from node.actors import make_actor, mlp
-from node.algo import LagrangeMultiplier, RunningNorm, gae
 from node.config import LearnerConfig
+from node.gae import RunningNorm, gae
+from node.lagrange import make_lagrangian
 from node.rules import make_update_rule
 from node.update import Batch
 from simulator.interface import ActionSpace, Box, Discrete
@@ -131,7 +132,7 @@ class Learner:
         self.critic_opt = optim.adam(self.critic.parameters(), cfg.critic_lr)
         self.cost_critic_opt = optim.adam(self.cost_critic.parameters(), cfg.critic_lr)
         self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
-        self.lagrange = LagrangeMultiplier.of(cfg.lagrange, cfg.gamma)
+        self.lagrange = make_lagrangian(cfg.lagrange, cfg.gamma)
         self.update_rule = make_update_rule(cfg)
         self.generator = torch.Generator().manual_seed(seed)
         # actor and critics shuffle with their own generators, so the critic update may run

@@ -34,8 +34,8 @@ from bus.schema import (
 )
 from bus.session import Bus
 from bus.traffic import CpuSplit, cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
-from node.algo import compound_factor
 from node.learner import Learner, make_learner
+from node.update import compound_factor
 from simulator.env import group_slices
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from node.algo import LagrangeMultiplier
+from node.lagrange import Lagrangian
 from node.update import Batch, PPOClip
 
 
@@ -86,7 +86,7 @@ class HATRPO(PPOClip):
         batch: Batch,
         factor: np.ndarray | None,
         minibatches: Iterable[torch.Tensor],
-        lagrange: LagrangeMultiplier,
+        lagrange: Lagrangian,
     ) -> tuple[np.ndarray, dict]:
         """One trust-region step on the whole batch (no optimiser, no minibatches)."""
         tr = self.cfg.trust_region
@@ -217,7 +217,7 @@ class MACPO(HATRPO):
         batch: Batch,
         factor: np.ndarray | None,
         minibatches: Iterable[torch.Tensor],
-        lagrange: LagrangeMultiplier,
+        lagrange: Lagrangian,
     ) -> tuple[np.ndarray, dict]:
         cfg, tr, cpo = self.cfg, self.cfg.trust_region, self.cfg.cpo
         m, adv_r, adv_c = self.weights(batch, factor)

@@ -15,8 +15,29 @@ import torch
 from torch import nn
 
 from node import optim
-from node.algo import LagrangeMultiplier, clipped_surrogate, normalize_advantages
 from node.config import LearnerConfig
+from node.gae import normalize_advantages
+from node.lagrange import Lagrangian
+
+
+def clipped_surrogate(
+    ratio: torch.Tensor, advantage: torch.Tensor, factor: torch.Tensor, clip: float
+) -> torch.Tensor:
+    """Per-sample Scal-MAPPO-L objective M · min(r A, clip(r, 1±ε) A), to be maximised."""
+    unclipped = ratio * advantage
+    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantage
+    return factor * torch.min(unclipped, clipped)
+
+
+def compound_factor(ratios: list[np.ndarray]) -> np.ndarray | None:
+    """The sequential factor M after the given predecessors: the product of their per-sample
+    ratios; None (M = 1) when there are none."""
+    if not ratios:
+        return None
+    factor = np.ones_like(ratios[0])
+    for r in ratios:
+        factor = factor * r
+    return factor
 
 
 @dataclass
@@ -66,16 +87,16 @@ class PPOClip:
 
     # hooks a variant overrides
     def advantage(
-        self, reward: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+        self, reward: torch.Tensor, cost: torch.Tensor, lagrange: Lagrangian
     ) -> torch.Tensor:
         return reward
 
     def after_minibatch(
-        self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+        self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: Lagrangian
     ) -> None:
         pass
 
-    def before_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
+    def before_epochs(self, batch: Batch, lagrange: Lagrangian) -> None:
         pass
 
     def weights(
@@ -102,7 +123,7 @@ class PPOClip:
         batch: Batch,
         factor: np.ndarray | None,
         minibatches: Iterable[torch.Tensor],
-        lagrange: LagrangeMultiplier,
+        lagrange: Lagrangian,
     ) -> tuple[np.ndarray, dict]:
         """Returns this agent's ratio π_new/π_old on the whole batch (for the next agent's
         M) and the update's statistics."""
@@ -143,18 +164,18 @@ class PPOLagrangian(PPOClip):
     name = "ppo-lag"
 
     def advantage(
-        self, reward: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+        self, reward: torch.Tensor, cost: torch.Tensor, lagrange: Lagrangian
     ) -> torch.Tensor:
         lam = lagrange.value
         return (reward - lam * cost) / (1 + lam) if lagrange.adaptive else reward - lam * cost
 
     def after_minibatch(
-        self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: LagrangeMultiplier
+        self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: Lagrangian
     ) -> None:
         ratio_cost = float((ratio.detach() * cost).mean())
         lagrange.minibatch_step(batch.episode_cost, self.cfg.cost_limit, ratio_cost)
 
-    def before_epochs(self, batch: Batch, lagrange: LagrangeMultiplier) -> None:
+    def before_epochs(self, batch: Batch, lagrange: Lagrangian) -> None:
         lagrange.iteration_step(batch.episode_cost, self.cfg.cost_limit)
 
 

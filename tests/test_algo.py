@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from node.algo import LagrangeMultiplier, RunningNorm, clipped_surrogate, compound_factor, gae
+from node.gae import RunningNorm, gae
+from node.lagrange import LAGRANGE_RULES, AdamLambda, Lagrangian, MappoLLambda, PidLambda
+from node.update import clipped_surrogate, compound_factor
 
 
 def test_gae_with_a_terminal_in_the_middle():
@@ -52,7 +54,7 @@ def test_clipped_surrogate():
 
 
 def test_lambda_rises_above_the_limit_and_falls_to_zero_below_it():
-    lag = LagrangeMultiplier("mappo-l", value=0.78, lr=0.5, gamma=0.99)
+    lag = MappoLLambda(value=0.78, lr=0.5, gamma=0.99)
     values = []
     for _ in range(20):
         lag.minibatch_step(episode_cost=50.0, limit=25.0, ratio_cost_adv=0.0)
@@ -65,7 +67,7 @@ def test_lambda_rises_above_the_limit_and_falls_to_zero_below_it():
 
 
 def test_pid_lagrangian_on_the_error_normalised_by_the_limit():
-    lag = LagrangeMultiplier("pid", value=0.0, kp=0.5, ki=0.1, kd=0.0, max_value=100.0)
+    lag = PidLambda(value=0.0, kp=0.5, ki=0.1, kd=0.0, max_value=100.0)
     lag.iteration_step(episode_cost=30.0, limit=20.0)  # e = 10 / 20 = 0.5
     assert lag.value == pytest.approx(0.5 * 0.5 + 0.1 * 0.5)
     lag.iteration_step(episode_cost=30.0, limit=20.0)
@@ -82,13 +84,13 @@ def test_pid_lagrangian_on_the_error_normalised_by_the_limit():
     assert lag.value == 100.0 and lag.integral == pytest.approx(100.0 / 0.1)
     lag.iteration_step(episode_cost=0.0, limit=20.0)
     assert lag.value < 100.0
-    zero_limit = LagrangeMultiplier("pid", value=0.0, kp=1.0, ki=0.0, kd=0.0)
+    zero_limit = PidLambda(value=0.0, kp=1.0, ki=0.0, kd=0.0)
     zero_limit.iteration_step(episode_cost=3.0, limit=0.0)  # normalised by max(d, 1)
     assert zero_limit.value == pytest.approx(3.0)
 
 
 def test_pid_integral_starts_at_zero_so_lambda0_weights_the_first_update_only():
-    lag = LagrangeMultiplier("pid", value=0.78, kp=0.0, ki=0.1, kd=0.0, error_clip=1.0)
+    lag = PidLambda(value=0.78, kp=0.0, ki=0.1, kd=0.0, error_clip=1.0)
     assert lag.value == 0.78  # the first update's λ
     lag.iteration_step(episode_cost=600.0, limit=25.0)  # e clipped to 1
     assert lag.value == pytest.approx(0.1) and lag.integral == 1.0
@@ -97,7 +99,7 @@ def test_pid_integral_starts_at_zero_so_lambda0_weights_the_first_update_only():
 def test_adam_lagrangian_rises_over_the_limit_and_falls_under_it():
     """One Adam step on −λ·(J_c − d) per iteration: the first step has size lr (Adam's
     bias-corrected m/√v is ±1), and λ stays in [0, λ_max]."""
-    lag = LagrangeMultiplier("adam", value=0.78, lr=0.035, max_value=2.0)
+    lag = AdamLambda(value=0.78, lr=0.035, max_value=2.0)
     lag.iteration_step(episode_cost=50.0, limit=25.0)
     assert lag.value == pytest.approx(0.78 + 0.035, abs=1e-9)
     for _ in range(200):
@@ -108,7 +110,7 @@ def test_adam_lagrangian_rises_over_the_limit_and_falls_under_it():
     assert lag.value == 0.0
     lag.minibatch_step(100.0, 0.0, 1.0)  # only per iteration
     assert lag.value == 0.0
-    restored = LagrangeMultiplier("adam", lr=0.035)
+    restored = AdamLambda(lr=0.035)
     restored.load_state_dict(lag.state_dict())
     assert restored.state_dict() == lag.state_dict()
 
@@ -123,7 +125,7 @@ def test_running_norm_matches_numpy():
     np.testing.assert_allclose(norm.denormalize(norm.normalize(data)), data)
 
 
-def _lambda_after_phases(lag: LagrangeMultiplier, phases: list[tuple[float, int]]) -> list:
+def _lambda_after_phases(lag: Lagrangian, phases: list[tuple[float, int]]) -> list:
     """λ after each phase of (J_c, iterations) against d = 25, from its start."""
     seen = [lag.value]
     for cost, iterations in phases:
@@ -139,7 +141,7 @@ def test_a_short_second_moment_lets_late_errors_move_lambda_at_full_step():
     α_λ per iteration within a few dozen (0.026 on average over the hundred)."""
     moved = {}
     for beta2 in (0.999, 0.9):
-        lag = LagrangeMultiplier(rule="adam", value=0.0, lr=0.035, beta2=beta2, max_value=1e9)
+        lag = AdamLambda(value=0.0, lr=0.035, beta2=beta2, max_value=1e9)
         _, before, after = _lambda_after_phases(lag, [(475.0, 100), (50.0, 100)])
         moved[beta2] = (after - before) / 100
     assert moved[0.9] > 0.7 * 0.035
@@ -153,7 +155,7 @@ def test_a_clipped_error_keeps_a_late_small_excess_moving_lambda():
     at over a tenth of α_λ, and the start's steps are the same full α_λ either way."""
     moved, start = {}, {}
     for clip in (0.0, 1.0):
-        lag = LagrangeMultiplier(rule="adam", value=0.0, lr=0.14, error_clip=clip, max_value=1e9)
+        lag = AdamLambda(value=0.0, lr=0.14, error_clip=clip, max_value=1e9)
         _, start[clip], before, after = _lambda_after_phases(
             lag, [(625.0, 30), (20.0, 100), (28.0, 50)]
         )
@@ -170,7 +172,7 @@ def test_fall_scale_slows_lambdas_fall_and_leaves_its_rise():
     for rule, extra in (("adam", {"lr": 0.14, "error_clip": 1.0}), ("pid", {"kp": 0.0, "ki": 0.1})):
         rise, fall = {}, {}
         for scale in (1.0, 0.25):
-            lag = LagrangeMultiplier(rule=rule, value=0.0, fall_scale=scale, max_value=1e9, **extra)
+            lag = LAGRANGE_RULES[rule](value=0.0, fall_scale=scale, max_value=1e9, **extra)
             start, top, end = _lambda_after_phases(lag, [(625.0, 30), (0.0, 40)])
             rise[scale], fall[scale] = top - start, top - end
         assert rise[0.25] == pytest.approx(rise[1.0], rel=1e-9), rule
@@ -181,8 +183,29 @@ def test_lambda_moves_against_the_tightened_limit():
     """With margin 0.5 and d = 25, λ targets 12.5: a J_c of 20 raises λ, 10 lowers it."""
     for cost, rises in ((20.0, True), (10.0, False)):
         for rule in ("adam", "pid", "mappo-l"):
-            lag = LagrangeMultiplier(rule=rule, value=1.0, lr=0.035, margin=0.5, kp=0.0, ki=1.0)
-            lag.integral = 1.0
+            own = {"adam": {"lr": 0.035}, "pid": {"kp": 0.0, "ki": 1.0, "integral": 1.0}}
+            lag = LAGRANGE_RULES[rule](value=1.0, margin=0.5, **own.get(rule, {"lr": 0.035}))
             lag.iteration_step(episode_cost=cost, limit=25.0)
             lag.minibatch_step(episode_cost=cost, limit=25.0, ratio_cost_adv=0.0)
             assert (lag.value > 1.0) == rises, (rule, cost, lag.value)
+
+
+def test_each_lambda_rule_is_one_class_built_from_its_own_fields():
+    from node.config import LagrangeConfig
+    from node.lagrange import make_lagrangian
+
+    cfg = LagrangeConfig(rule="pid", init=0.3, kp=0.7, ki=0.2, max=9.0, lr=5.0)
+    pid = make_lagrangian(cfg, gamma=0.9)
+    assert type(pid) is PidLambda and pid.adaptive
+    assert (pid.value, pid.kp, pid.ki, pid.max_value) == (0.3, 0.7, 0.2, 9.0)
+    assert not hasattr(pid, "lr") and set(pid.state_dict()) == {"value", "integral", "prev_error"}
+    adam = make_lagrangian(LagrangeConfig(rule="adam", lr=0.05, beta2=0.9), gamma=0.9)
+    assert type(adam) is AdamLambda and (adam.lr, adam.beta2) == (0.05, 0.9)
+    paper = make_lagrangian(LagrangeConfig(), gamma=0.9)
+    assert type(paper) is MappoLLambda and not paper.adaptive and paper.gamma == 0.9
+    assert sorted(LAGRANGE_RULES) == ["adam", "mappo-l", "pid"]
+    with pytest.raises(ValueError, match="learner.lagrange.rule 'ppo' is unknown"):
+        LagrangeConfig(rule="ppo").validate()
+    # a checkpoint of another rule's fields loads what this rule has
+    pid.load_state_dict({"value": 2.0, "integral": 3.0, "adam_t": 7})
+    assert (pid.value, pid.integral, pid.prev_error) == (2.0, 3.0, 0.0)

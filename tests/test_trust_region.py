@@ -9,8 +9,8 @@ import torch
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from node.actors import CategoricalActor, GaussianActor
-from node.algo import LagrangeMultiplier
 from node.config import LearnerConfig
+from node.lagrange import MappoLLambda
 from node.trust_region import (
     HATRPO,
     MACPO,
@@ -76,7 +76,7 @@ def test_a_hatrpo_step_improves_the_surrogate_within_the_kl_bound(delta):
     old = actor.snapshot(batch.obs)
     before = [p.detach().clone() for p in actor.parameters()]
     factor = np.random.default_rng(3).uniform(0.8, 1.2, N)
-    ratio, stats = rule.update(actor, None, batch, factor, [], LagrangeMultiplier(0.0))
+    ratio, stats = rule.update(actor, None, batch, factor, [], MappoLLambda(0.0))
     kl = float(actor.kl_from(old, batch.obs).mean().detach())
     assert stats["step_accepted"] == 1.0 and 0 < kl <= delta and stats["kl"] == pytest.approx(kl)
     assert any(not torch.equal(a, b) for a, b in zip(before, actor.parameters()))
@@ -99,7 +99,7 @@ def test_a_batch_without_signal_leaves_the_policy_as_it_was():
     batch.logp = actor.log_prob(batch.obs, batch.actions).detach()
     batch.reward_advantage[:] = 1.5  # normalised: all zero, so no gradient and no direction
     before = [p.detach().clone() for p in actor.parameters()]
-    _, stats = HATRPO(cfg).update(actor, None, batch, None, [], LagrangeMultiplier(0.0))
+    _, stats = HATRPO(cfg).update(actor, None, batch, None, [], MappoLLambda(0.0))
     assert stats["step_accepted"] == 0.0 and stats["kl"] == 0.0
     assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
 
@@ -187,7 +187,7 @@ def test_a_macpo_update_keeps_the_kl_bound_on_every_minibatch():
     rng = np.random.default_rng(1)
     minibatches = [torch.from_numpy(rng.permutation(N)[:32]) for _ in range(4)]
     old = actor.snapshot(batch.obs)
-    ratio, stats = MACPO(cfg).update(actor, None, batch, None, minibatches, LagrangeMultiplier(0))
+    ratio, stats = MACPO(cfg).update(actor, None, batch, None, minibatches, MappoLLambda(0))
     assert stats["step_accepted"] > 0 and stats["cpo_case"] in (0.0, 1.0)  # infeasible
     assert ratio.shape == (N,) and np.isfinite(ratio).all()
     assert float(actor.kl_from(old, batch.obs).mean().detach()) < 4 * cfg.cpo.kl_threshold

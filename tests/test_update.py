@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from node.actors import GaussianActor
-from node.algo import LagrangeMultiplier
 from node.config import UPDATE_RULE_NAMES, LearnerConfig
+from node.lagrange import Lagrangian, MappoLLambda, PidLambda
 from node.rules import UPDATE_RULES, make_update_rule
 from node.trust_region import HATRPO
 from node.update import Batch, PPOClip, PPOLagrangian, ScorePolicyGradient
@@ -30,7 +30,7 @@ def _batch(seed: int = 0, episode_cost: float = 40.0) -> Batch:
     )
 
 
-def _run(rule, lagrange: LagrangeMultiplier, factor=None) -> tuple[np.ndarray, dict, list]:
+def _run(rule, lagrange: Lagrangian, factor=None) -> tuple[np.ndarray, dict, list]:
     cfg = rule.cfg
     torch.manual_seed(0)
     actor = GaussianActor(OBS, ACT, cfg)
@@ -54,8 +54,8 @@ def test_registry_names_every_rule_once():
 
 def test_lagrangian_rule_with_lambda_held_at_zero_is_ppo():
     cfg = LearnerConfig()
-    ppo = _run(PPOClip(cfg), LagrangeMultiplier(value=0.0, lr=0.0))
-    lag = _run(PPOLagrangian(cfg), LagrangeMultiplier(value=0.0, lr=0.0))
+    ppo = _run(PPOClip(cfg), MappoLLambda(value=0.0, lr=0.0))
+    lag = _run(PPOLagrangian(cfg), MappoLLambda(value=0.0, lr=0.0))
     np.testing.assert_array_equal(ppo[0], lag[0])
     for a, b in zip(ppo[2], lag[2]):
         assert torch.equal(a, b)
@@ -63,21 +63,21 @@ def test_lagrangian_rule_with_lambda_held_at_zero_is_ppo():
 
 def test_lagrangian_rule_moves_lambda_and_changes_the_step():
     cfg = LearnerConfig()
-    lagrange = LagrangeMultiplier(value=1.0, lr=0.5)
+    lagrange = MappoLLambda(value=1.0, lr=0.5)
     _, _, lag_params = _run(PPOLagrangian(cfg), lagrange)
     # J_c = 40 over the limit of 25: λ rises from 1.0 (8 minibatch steps)
     assert lagrange.value > 1.0
-    _, _, ppo_params = _run(PPOClip(cfg), LagrangeMultiplier(value=1.0, lr=0.5))
+    _, _, ppo_params = _run(PPOClip(cfg), MappoLLambda(value=1.0, lr=0.5))
     assert any(not torch.equal(a, b) for a, b in zip(lag_params, ppo_params))
 
 
 def test_factor_weights_the_surrogate():
     cfg = LearnerConfig()
-    ones = _run(PPOClip(cfg), LagrangeMultiplier(), factor=np.ones(N))
-    none = _run(PPOClip(cfg), LagrangeMultiplier(), factor=None)
+    ones = _run(PPOClip(cfg), MappoLLambda(), factor=np.ones(N))
+    none = _run(PPOClip(cfg), MappoLLambda(), factor=None)
     np.testing.assert_array_equal(ones[0], none[0])
     # M = 0 on half the samples takes them out of the objective: a different step
-    half = _run(PPOClip(cfg), LagrangeMultiplier(), factor=np.repeat([0.0, 1.0], N // 2))
+    half = _run(PPOClip(cfg), MappoLLambda(), factor=np.repeat([0.0, 1.0], N // 2))
     assert not np.array_equal(half[0], none[0])
     assert set(none[1]) == {"actor_loss", "entropy", "kl"}
 
@@ -85,8 +85,8 @@ def test_factor_weights_the_surrogate():
 def test_adaptive_rules_scale_the_lagrangian_advantage_by_one_plus_lambda():
     rule = PPOLagrangian(LearnerConfig())
     reward, cost = torch.tensor([1.0, -2.0]), torch.tensor([0.5, 1.0])
-    paper = LagrangeMultiplier("mappo-l", value=3.0)
-    adaptive = LagrangeMultiplier("pid", value=3.0)
+    paper = MappoLLambda(value=3.0)
+    adaptive = PidLambda(value=3.0)
     torch.testing.assert_close(rule.advantage(reward, cost, paper), reward - 3.0 * cost)
     torch.testing.assert_close(rule.advantage(reward, cost, adaptive), (reward - 3.0 * cost) / 4)
 
@@ -123,9 +123,9 @@ def test_an_adaptive_lambda_moves_on_this_rollouts_cost_before_the_actor_learns(
     (OmniSafe's order), not with the previous rollout's λ."""
     seen_cls = type("Seen", (_Seen, rule), {}) if rule is HATRPO else _Seen
     seen = seen_cls(LearnerConfig())
-    lagrange = LagrangeMultiplier("pid", value=0.0)
+    lagrange = PidLambda(value=0.0)
     _run(seen, lagrange)  # J_c = 40 over the limit of 25
-    expected = LagrangeMultiplier("pid", value=0.0)
+    expected = PidLambda(value=0.0)
     expected.iteration_step(40.0, LearnerConfig().cost_limit)
     assert expected.value > 0
     assert seen.lambdas and set(seen.lambdas) == {expected.value}
@@ -134,7 +134,7 @@ def test_an_adaptive_lambda_moves_on_this_rollouts_cost_before_the_actor_learns(
 
 def test_mappo_l_keeps_its_per_minibatch_step_after_each_minibatch():
     seen = _Seen(LearnerConfig())
-    lagrange = LagrangeMultiplier("mappo-l", value=1.0, lr=0.5)
+    lagrange = MappoLLambda(value=1.0, lr=0.5)
     _run(seen, lagrange)
     assert seen.lambdas[0] == 1.0  # the first minibatch sees λ₀
     assert len(set(seen.lambdas)) == len(seen.lambdas)  # a new λ for every minibatch
