@@ -12,9 +12,9 @@ from tqdm import tqdm
 
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir, rows_per_episode
-from node.algo import compound_factor
 from node.learner import make_learner
 from node.networked import drive_in_process
+from node.update import compound_factor
 from simulator.env import group_slices, make_groups
 
 
