@@ -146,7 +146,8 @@ class Learner:
         self.buffer = RolloutBuffer(rollout_steps, num_envs, obs_dim, act_dim)
         self._batch: Batch | None = None
         self._critic_job = None
-        self._critic_losses: list[tuple[float, float]] = []
+        self._critic_losses: list[torch.Tensor] = []
+        self._critic_clipped: list[torch.Tensor] = []
 
     # ------------------------------------------------------------------ acting
 
@@ -258,7 +259,7 @@ class Learner:
         """Queue this iteration's critic update; run it with ``critic_step`` (one minibatch
         at a time, e.g. while waiting for messages) or ``finish_critics``."""
         self._critic_job = self._critic_minibatches(self._batch)
-        self._critic_losses = []
+        self._critic_losses, self._critic_clipped = [], []
 
     def _critic_minibatches(self, batch: Batch):
         def tensor(x: np.ndarray) -> torch.Tensor:
@@ -283,15 +284,20 @@ class Learner:
         )
         for idx in self._minibatches(len(batch), self.critic_rng):
             obs = batch.obs[idx]
-            losses = []
+            losses, clipped = [], []
             for net, opt, target, anchor, clip in critics:
-                loss = self._value_loss(net(obs).squeeze(-1), target[idx], anchor[idx], clip)
+                pred = net(obs).squeeze(-1)
+                loss = self._value_loss(pred, target[idx], anchor[idx], clip)
                 opt.zero_grad()
                 (self.cfg.value_coef * loss).backward()
                 nn.utils.clip_grad_norm_(net.parameters(), self.cfg.max_grad_norm, foreach=True)
                 optim.step(opt)
                 losses.append(loss.detach())
+                # the samples whose prediction the clip held back
+                moved = (pred.detach() - anchor[idx]).abs()
+                clipped.append((moved > clip).float().mean() if clip > 0 else torch.tensor(0.0))
             self._critic_losses.append(torch.stack(losses))
+            self._critic_clipped.append(torch.stack(clipped))
             yield
 
     def _value_loss(self, pred, target, anchor, clip: float) -> torch.Tensor:
@@ -326,8 +332,14 @@ class Learner:
         if not self._critic_losses:
             return {}
         lr, lc = torch.stack(self._critic_losses).mean(0).tolist()
-        self._critic_losses = []
-        return {"critic_loss": lr, "cost_critic_loss": lc}
+        clip_r, clip_c = torch.stack(self._critic_clipped).mean(0).tolist()
+        self._critic_losses, self._critic_clipped = [], []
+        return {
+            "critic_loss": lr,
+            "cost_critic_loss": lc,
+            "critic_clip_fraction": clip_r,
+            "cost_critic_clip_fraction": clip_c,
+        }
 
     def update_critics(self) -> dict:
         self.start_critics()
@@ -345,11 +357,16 @@ class Learner:
             group["lr"] = lr
         batch = self._batch
         minibatches = self._minibatches(len(batch), self.np_rng)
+        lambda_before = self.lagrange.value
         ratio, stats = self.update_rule.update(
             self.actor, self.actor_opt, batch, factor, minibatches, self.lagrange
         )
+        # where a surge comes from: λ as the iteration found it and as it leaves it, and
+        # the cost advantage's spread before its normalisation divides it out
+        stats["lambda_before"] = lambda_before
         stats["lambda"] = self.lagrange.value
         stats["episode_cost_jc"] = batch.episode_cost
+        stats["cost_advantage_std"] = float(np.std(batch.cost_advantage))
         return ratio, stats
 
     def finish_iteration(self) -> None:

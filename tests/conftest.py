@@ -16,3 +16,12 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.module.__name__.rsplit(".", 1)[-1] in CLUSTER_MODULES:
             item.add_marker(pytest.mark.cluster)
+
+
+def pytest_terminal_summary(terminalreporter):
+    from tests.podman_util import REPORT
+
+    if REPORT:
+        terminalreporter.section("container engine")
+        for line in REPORT:
+            terminalreporter.write_line(line)

@@ -28,6 +28,9 @@ runtime = "runc"
 DEBOOTSTRAP_BASE = "localhost/safehop-test-base:bookworm-py311"
 DEBOOTSTRAP_PACKAGES = "python3,python3-venv,python3-pip,python-is-python3,ca-certificates"
 REQUIRED = "SAFEHOP_REQUIRE_CONTAINER_TEST"  # set by .ci/run: no engine fails, not skips
+# what the container tests saw, printed at the end of the test run (tests/conftest.py), so
+# that CI's log shows the build, the exit codes, the equal metrics and the recovery
+REPORT: list[str] = []
 
 
 def unavailable(reason: str):

@@ -19,7 +19,7 @@ from coordinator.runners import start_run
 from coordinator.traffic import traffic_report
 from deploy.generate import CONTAINER_UID, STATE_VOLUME, compose_project, read_hosts
 from tests.cluster_util import ROOT, cfg, deterministic
-from tests.podman_util import Podman, base_image, build, engine, image_mb
+from tests.podman_util import REPORT, Podman, base_image, build, engine, image_mb
 
 pytestmark = pytest.mark.cluster
 
@@ -42,7 +42,7 @@ def image(tmp_path_factory) -> tuple[Podman, str]:
     podman = engine(tmp)
     base = base_image(podman, tmp)
     seconds = build(podman, ROOT, TAG, base, tmp)
-    print(f"built {TAG} from {base} in {seconds:.0f} s: {image_mb(podman, TAG):.0f} MB")
+    REPORT.append(f"built {TAG} from {base} in {seconds:.0f} s: {image_mb(podman, TAG):.0f} MB")
     return podman, TAG
 
 
@@ -60,6 +60,7 @@ def test_docker_run_image_train_writes_its_run_on_the_named_volume(image):
         (run_dir,) = (mount / "runs").iterdir()
         assert len(RunDir(run_dir).read_metrics()) == 1
         assert run_dir.stat().st_uid == CONTAINER_UID
+        REPORT.append(f"podman run {tag} train (volume only): exit 0, {run_dir.name} on the volume")
     finally:
         podman.run("volume", "rm", "-f", volume, check=False)
 
@@ -140,14 +141,21 @@ def test_a_generated_compose_deployment_runs_and_trains_as_in_process(
         code = wait_exit(podman, names["coordinator"], timeout=600)
         assert code == 0, logs(podman, project)
         said = podman.run("logs", names["coordinator"])
-        print(said.stdout[-2000:], said.stderr[-2000:])
         if kill:
             assert "lost node/0" in said.stderr and "rewinding the cluster" in said.stderr
-        assert deterministic(RunDir(run_dir).read_metrics()) == inproc_metrics
+            REPORT.append("compose (killed): " + said.stderr.strip().splitlines()[-1][:160])
+        rows = RunDir(run_dir).read_metrics()
+        assert deterministic(rows) == inproc_metrics
+        what = "node 0's process SIGKILLed after iteration 1, recovered" if kill else "plain"
+        REPORT.append(
+            f"compose ({what}): coordinator exit 0, {len(rows)} iterations equal to the "
+            f"in-process run's (reward {float(rows[-1]['episode_reward']):.3f})"
+        )
         if not kill:  # a recovered run also counts the replayed iteration's messages
             report = traffic_report(run_dir)
             assert all(a["matches_model"] for a in report["agents"]), report
             assert len(report["agents"]) == 2
+            REPORT.append("compose (plain): traffic counts equal to the model for both nodes")
         assert run_dir.stat().st_uid == CONTAINER_UID
     finally:
         podman.compose(compose, "down", "-v", timeout=300)

@@ -135,8 +135,16 @@ def test_run_directory_contents(tmp_path):
         "kl.0",
         "entropy.1",
         "env_steps_per_s",
+        # where the cost comes from: λ in and out, A_c's spread, the critics' clipped share
+        "lambda_before.0",
+        "cost_advantage_std.1",
+        "critic_clip_fraction.0",
+        "cost_critic_clip_fraction.1",
     ):
         assert col in header, col
+    for row in runner.run_dir.read_metrics():
+        assert 0 <= float(row["cost_critic_clip_fraction.0"]) <= 1
+        assert float(row["cost_advantage_std.0"]) >= 0
     ckpt = runner.run_dir.load_checkpoint()
     learner = ckpt["runner"]["learners"][0]
     for key in (
