@@ -9,7 +9,7 @@ from node.lagrange import LAGRANGE_RULES
 
 EPISODE_COSTS = ("episodes", "rate", "window")
 ACTOR_LR_DECAYS = ("constant", "linear")
-COST_ADVANTAGES = ("normalize", "center")
+COST_ADVANTAGES = ("normalize", "center", "running")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
 UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo", "primal-dual", "safe-dec-pg")
 # rules whose policy is linear in its input (a softmax over a linear map), not an MLP
@@ -222,7 +222,10 @@ class LearnerConfig:
     value_coef: float = 1.0
     # the cost advantage per batch: "normalize", (A_c − mean)/std as MACPO's MAPPO-L;
     # "center", A_c − mean as OmniSafe's buffer, so that a batch with little cost does not
-    # blow its critic's noise up to the reward advantage's unit scale
+    # blow its critic's noise up to the reward advantage's unit scale; "running",
+    # (A_c − mean)/σ̄ with σ̄² a moving average of the batches' variance
+    # (node/learner.py), so that a surge which triples σ(A_c) in one batch does not
+    # cut the penalty per unit of cost by three
     cost_advantage: str = "normalize"
     update: str = "ppo-lag"  # the actor-update rule; a preset sets it
     cost_limit: float = 25.0  # on the episode cost (sum of per-step costs over an episode)

@@ -24,6 +24,9 @@ from node.update import Batch
 from simulator.interface import ActionSpace, Box, Discrete
 
 _INIT_LOCK = threading.Lock()
+# the "running" cost advantage's σ̄² moves a tenth of the way to each batch's variance: a
+# surge of a few iterations barely moves it, the run's costly start is forgotten in ~20
+RUNNING_COST_SCALE_DECAY = 0.9
 
 
 @dataclass
@@ -132,6 +135,7 @@ class Learner:
         self.critic_opt = optim.adam(self.critic.parameters(), cfg.critic_lr)
         self.cost_critic_opt = optim.adam(self.cost_critic.parameters(), cfg.critic_lr)
         self.value_norm, self.cost_norm = RunningNorm(), RunningNorm()
+        self.cost_variance: float | None = None  # the "running" cost advantage's σ̄²
         self.lagrange = make_lagrangian(cfg.lagrange, cfg.gamma)
         self.update_rule = make_update_rule(cfg)
         self.generator = torch.Generator().manual_seed(seed)
@@ -243,8 +247,21 @@ class Learner:
             actions=torch.tensor(d.actions.reshape(T * B, -1)),
             logp=torch.tensor(d.logp.reshape(-1)),
             episode_cost=self.episode_cost(),
+            cost_scale=self._running_cost_scale(prepared["cost_advantage"]),
             **prepared,
         )
+
+    def _running_cost_scale(self, cost_advantage: np.ndarray) -> float:
+        """σ̄ for ``cost_advantage = "running"``: the moving average of the batches' A_c
+        variance, this batch's included (1 under the other modes)."""
+        if self.cfg.cost_advantage != "running":
+            return 1.0
+        var = float(np.var(cost_advantage))
+        decay = RUNNING_COST_SCALE_DECAY
+        self.cost_variance = (
+            var if self.cost_variance is None else (decay * self.cost_variance + (1 - decay) * var)
+        )
+        return float(np.sqrt(self.cost_variance))
 
     def _minibatches(self, n: int, rng: np.random.Generator):
         per = max(1, n // self.cfg.minibatches)
@@ -388,6 +405,7 @@ class Learner:
             "np_rng": self.np_rng.bit_generator.state,
             "episode_cost_acc": self.episode_cost_acc.copy(),
             "cost_window": list(self.cost_window),
+            "cost_variance": self.cost_variance,
         }
 
     def critic_state(self) -> dict:
@@ -431,6 +449,7 @@ class Learner:
         self.critic_rng.bit_generator.state = state["critic_rng"]
         self.episode_cost_acc = state["episode_cost_acc"].copy()
         self.cost_window = [tuple(w) for w in state.get("cost_window", [])]
+        self.cost_variance = state.get("cost_variance")
 
     def parameters_vector(self) -> np.ndarray:
         nets = (self.actor, self.critic, self.cost_critic)

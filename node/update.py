@@ -54,6 +54,7 @@ class Batch:
     reward_value: np.ndarray  # [N] the reward critic's prediction at collection (normalised)
     cost_value: np.ndarray  # [N] the cost critic's, likewise
     episode_cost: float  # J_c: this agent's mean episode cost in the rollout
+    cost_scale: float = 1.0  # σ̄ of the "running" cost advantage (node/learner.py)
 
     def __len__(self) -> int:
         return len(self.logp)
@@ -73,6 +74,7 @@ class Batch:
             batch.reward_value[pick],
             batch.cost_value[pick],
             batch.episode_cost,
+            batch.cost_scale,
         )
 
 
@@ -103,16 +105,18 @@ class PPOClip:
         self, batch: Batch, factor: np.ndarray | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The factor M per sample (1 for the first agent), the normalised reward advantage
-        and the cost advantage, normalised or centred (``learner.cost_advantage``)."""
+        and the cost advantage, normalised, centred or on its running scale
+        (``learner.cost_advantage``)."""
         n = len(batch)
         m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
         adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
         adv_c = torch.as_tensor(batch.cost_advantage, dtype=torch.float32)
-        adv_c = (
-            normalize_advantages(adv_c)
-            if self.cfg.cost_advantage == "normalize"
-            else adv_c - adv_c.mean()
-        )
+        if self.cfg.cost_advantage == "normalize":
+            adv_c = normalize_advantages(adv_c)
+        elif self.cfg.cost_advantage == "running":
+            adv_c = (adv_c - adv_c.mean()) / (batch.cost_scale + 1e-8)
+        else:
+            adv_c = adv_c - adv_c.mean()
         return m, adv_r, adv_c
 
     # the update itself

@@ -262,3 +262,20 @@ def test_the_cost_critic_has_its_own_value_clip():
     np.testing.assert_array_equal(cost, critics(cost_value_clip=0.2)[1])  # the default
     with pytest.raises(ValueError, match="learner.cost_value_clip must be >= 0"):
         LearnerConfig(cost_value_clip=-1.0).validate()
+
+
+def test_the_running_cost_scale_is_a_moving_average_and_survives_a_checkpoint():
+    from node.learner import RUNNING_COST_SCALE_DECAY
+
+    cfg = LearnerConfig(minibatches=4, cost_advantage="running")
+    learner, _ = _filled(cfg=cfg)
+    first = float(np.var(learner._batch.cost_advantage))
+    assert learner._batch.cost_scale == pytest.approx(np.sqrt(first))
+    restored = Learner(0, OBS, ACT, cfg, 5, T, B, episode_length=10)
+    restored.load_state_dict(learner.state_dict())
+    assert restored.cost_variance == learner.cost_variance
+    second = 4.0
+    scale = learner._running_cost_scale(np.array([-2.0, 2.0]))  # a batch of variance 4
+    expected = RUNNING_COST_SCALE_DECAY * first + (1 - RUNNING_COST_SCALE_DECAY) * second
+    assert scale == pytest.approx(np.sqrt(expected))
+    assert _filled()[0]._batch.cost_scale == 1.0  # the default normalises per batch

@@ -139,3 +139,19 @@ def test_mappo_l_keeps_its_per_minibatch_step_after_each_minibatch():
     assert seen.lambdas[0] == 1.0  # the first minibatch sees λ₀
     assert len(set(seen.lambdas)) == len(seen.lambdas)  # a new λ for every minibatch
     assert lagrange.value != seen.lambdas[-1]  # and a step after the last one
+
+
+def test_a_running_cost_scale_keeps_a_surge_in_its_units():
+    """cost_advantage = "running" divides the centred A_c by the batch's σ̄ (a moving
+    average), not by the batch's own σ: a batch whose A_c is three times as spread keeps
+    three times the weight, where per-batch normalisation gives both unit scale."""
+    rule = PPOClip(LearnerConfig(cost_advantage="running"))
+    calm, surge = _batch(), _batch()
+    surge.cost_advantage = 3 * calm.cost_advantage
+    calm.cost_scale = surge.cost_scale = float(np.std(calm.cost_advantage))
+    _, _, c_calm = rule.weights(calm, None)
+    _, _, c_surge = rule.weights(surge, None)
+    torch.testing.assert_close(c_surge, 3 * c_calm)
+    torch.testing.assert_close(c_calm.std(unbiased=False), torch.tensor(1.0), rtol=1e-4, atol=0)
+    normal = PPOClip(LearnerConfig())
+    torch.testing.assert_close(normal.weights(surge, None)[2], normal.weights(calm, None)[2])
