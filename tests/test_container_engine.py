@@ -65,6 +65,33 @@ def test_docker_run_image_train_writes_its_run_on_the_named_volume(image):
         podman.run("volume", "rm", "-f", volume, check=False)
 
 
+def test_the_video_target_renders_an_episode_and_the_runtime_says_how_to_get_it(image, tmp_path):
+    podman, tag = image
+    video = "localhost/safehop:test-video"
+    seconds = build(podman, ROOT, video, base_image(podman, tmp_path), tmp_path, target="video")
+    REPORT.append(
+        f"built {video} (--target video) in {seconds:.0f} s: {image_mb(podman, video):.0f} MB"
+    )
+    volume = f"safehop-video-{time.time_ns() % 100000}"
+    mount = ["run", "--rm", "-v", f"{volume}:/var/lib/safehop"]
+    try:
+        tiny = ["--set", "num_envs=2", "--set", "rollout_length=400", "--set", "episode_length=400"]
+        train = ["train", "--task", "manyagent_ant_2x3", "--steps", "800", "--transport"]
+        podman.run(*mount, video, *train, "inproc", "--no-progress", "--run-dir", "runs/v", *tiny)
+        film = ["eval", "runs/v", "--episodes", "1", "--num-envs", "1", "--video-steps", "20"]
+        podman.run(*mount, video, *film, "--video", "runs/v/ep.mp4", timeout=600)
+        where = podman.run("volume", "inspect", "--format", "{{.Mountpoint}}", volume).stdout
+        assert (Path(where.strip()) / "runs" / "v" / "ep.mp4").stat().st_size > 10_000
+        refused = podman.run(*mount, tag, *film, "--video", "runs/v/no.mp4", check=False)
+        assert refused.returncode == 2 and "--target video" in refused.stderr, refused.stderr
+        REPORT.append(
+            "video target: eval --video rendered an MP4; the runtime image refuses it, "
+            "naming the target"
+        )
+    finally:
+        podman.run("volume", "rm", "-f", volume, check=False)
+
+
 def generate(tmp_path: Path) -> tuple[Path, Path]:
     """A user's steps: write the hosts file, generate into install_dir, hand it to the
     containers' user (docs/deploy.md). Returns the compose file and install_dir."""
