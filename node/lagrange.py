@@ -82,6 +82,17 @@ class _AdaptiveLambda(Lagrangian):
 
     adaptive: ClassVar[bool] = True
 
+    @staticmethod
+    def shared(cfg: LagrangeConfig) -> dict:
+        """The fields every adaptive rule reads from ``[learner.lagrange]``."""
+        return {
+            "value": cfg.init,
+            "margin": cfg.margin,
+            "max_value": cfg.max,
+            "error_clip": cfg.error_clip,
+            "fall_scale": cfg.fall_scale,
+        }
+
     def in_limits(self, episode_cost: float, limit: float) -> float:
         """(J_c − d)/max(d, 1) against the tightened d, clipped to ±error_clip if set."""
         error = (episode_cost - limit) / max(limit, 1.0)
@@ -105,15 +116,7 @@ class AdamLambda(_AdaptiveLambda):
 
     @classmethod
     def of(cls, cfg: LagrangeConfig, gamma: float) -> AdamLambda:
-        return cls(
-            value=cfg.init,
-            margin=cfg.margin,
-            max_value=cfg.max,
-            error_clip=cfg.error_clip,
-            fall_scale=cfg.fall_scale,
-            lr=cfg.lr,
-            beta2=cfg.beta2,
-        )
+        return cls(**cls.shared(cfg), lr=cfg.lr, beta2=cfg.beta2)
 
     def iteration_step(self, episode_cost: float, limit: float) -> None:
         limit = self.target(limit)
@@ -142,16 +145,7 @@ class PidLambda(_AdaptiveLambda):
 
     @classmethod
     def of(cls, cfg: LagrangeConfig, gamma: float) -> PidLambda:
-        return cls(
-            value=cfg.init,
-            margin=cfg.margin,
-            max_value=cfg.max,
-            error_clip=cfg.error_clip,
-            fall_scale=cfg.fall_scale,
-            kp=cfg.kp,
-            ki=cfg.ki,
-            kd=cfg.kd,
-        )
+        return cls(**cls.shared(cfg), kp=cfg.kp, ki=cfg.ki, kd=cfg.kd)
 
     def iteration_step(self, episode_cost: float, limit: float) -> None:
         error = self.scale_fall(self.in_limits(episode_cost, self.target(limit)))
