@@ -1,7 +1,7 @@
 """The paper's experiments at a reduced budget, on the Zenoh cluster, with the numbers the
 paper could not give (messages and bytes per agent per step). Resumable: finished runs are
 skipped, a run cut short resumes from its checkpoint, and a larger ``--steps`` extends
-every run. At the end it writes docs/results.md and the curves.
+every run. At the end it writes docs/results/<root>/tables.md and the curves.
 
     python -m bench.reproduce [--steps 2000000] [--seeds 0 1] [--only kappa presets ...]
                               [--tasks T ...] [--root runs/reproduce] [--report-only]
@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.seeds import FINAL_FRACTION, final
 from coordinator.cluster import free_endpoint
 from coordinator.config import PRESETS, load_config
 from coordinator.plots import plot_runs
@@ -49,16 +50,13 @@ from coordinator.traffic import TRAFFIC_FILE, traffic_report
 SETTINGS = {"num_envs": 16}  # the rollout length is the preset's or the profile's
 WIRELESS_PPO_ROLLOUT = 96  # 8 twelve-step episodes per copy, where the profile has 1000
 # λ's Adam step, 0.14 per 1000-step rollout scaled to the same step per env step: at 0.14
-# per 96-step rollout λ swung the cost between 2 and 8 (docs/results.md). The rule is
+# per 96-step rollout λ swung the cost between 2 and 8 (docs/results-history.md). The rule is
 # pinned to Adam, the rule these rows ran with, as the default profile's pid integral
 # steps once per update and would rise 10x faster per env step at this rollout length.
 WIRELESS_PPO_LAMBDA = {
     "learner.lagrange.rule": "adam",
     "learner.lagrange.lr": 0.14 * WIRELESS_PPO_ROLLOUT / 1000,
 }
-# "final" reward and cost: the mean over the episodes that ended in the last 10% of the
-# iterations (the targets' measure), and at least the last one
-FINAL_FRACTION = 0.1
 # Scal-MAPPO-L's κ in the presets group: about half of each body's reach
 PRESET_KAPPA = {"manyagent_ant_2x3": 1, "manyagent_ant_3x2": 2, "manyagent_ant_6x1": 3}
 # the analysis is by hand in docs/results.md; the generated tables and curves of each root
@@ -215,15 +213,12 @@ def summarise(path: Path) -> dict:
     last = rows[-max(1, round(FINAL_FRACTION * len(rows))) :]
 
     wall = sum(float(r["wall_time_s"]) for r in rows)
-    steps = int(rows[-1]["env_steps"])
     lambdas = [float(v) for k, v in rows[-1].items() if k.startswith("lambda.")]
     out = {
-        "steps": steps,
-        "reward": episode_mean(last, "episode_reward"),
-        "cost": episode_mean(last, "episode_cost_mean"),
+        **final(path),
         "lambda": float(np.mean(lambdas)) if lambdas else math.nan,
         "wall_s": wall,
-        "steps_per_s": steps / wall,
+        "steps_per_s": int(rows[-1]["env_steps"]) / wall,
         "msgs_in_per_agent_step": math.nan,  # in-process runs count no traffic
         "bytes_in_per_agent_step": math.nan,
         "counts_match_model": None,

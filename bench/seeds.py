@@ -17,7 +17,9 @@ import numpy as np
 from coordinator.evaluate import bootstrap_mean, evaluate
 from coordinator.rundir import RunDir, episode_mean, load_run_config
 
-FINAL_FRACTION = 0.1  # "final": the episodes that ended in the last 10% of the iterations
+# "final" reward and cost: the mean over the episodes that ended in the last 10% of the
+# iterations (the targets' measure), and at least the last one
+FINAL_FRACTION = 0.1
 EVAL_EPISODES = 50
 EVAL_SEED = 12345
 

@@ -109,7 +109,7 @@ PRESETS: dict[str, Preset] = {
 # learner settings, and "lagrange" for [learner.lagrange]. "paper" is MACPO's scripts for
 # MAPPO-L (the defaults: 16 x 1000-step rollouts, actor lr 9e-5, 40 minibatches, σ₀ 0.366,
 # λ moving by α_λ = 1e-7, so that the cost acts as a fixed penalty). "default" is what the
-# sweep in docs/results.md chose: a smaller σ₀ (std_y_coef 0.3: 0.22), a larger actor lr
+# sweep of docs/ablations.md chose: a smaller σ₀ (std_y_coef 0.3: 0.22), a larger actor lr
 # with minibatches of 1000 samples, and a Lagrangian that enforces the limit. Its rollouts
 # were 250 steps until the 2e6-step runs showed 1000 (the paper's, one episode) holding
 # the limit where 250 did not; λ's step is 4× larger, per 4× longer iteration. Since

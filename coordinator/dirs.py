@@ -4,8 +4,8 @@ or in a container, with no directory made by hand."""
 
 from __future__ import annotations
 
-import getpass
 import os
+import pwd
 from pathlib import Path
 
 from coordinator.config import ConfigError
@@ -13,8 +13,8 @@ from coordinator.config import ConfigError
 
 def _user() -> str:
     try:
-        name = getpass.getuser()
-    except (KeyError, OSError):  # a container's uid with no passwd entry
+        name = pwd.getpwuid(os.getuid()).pw_name
+    except KeyError:  # a container's uid with no passwd entry
         name = "?"
     return f"user {name} (uid {os.getuid()}, gid {os.getgid()})"
 

@@ -90,7 +90,8 @@ def load_run_config(run_dir: str | Path) -> tuple[RunConfig, int]:
 class RunDir:
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        writable_dir(self.path / "logs", "the run directory's logs")
+        if not (self.path / "logs").is_dir():  # a finished run opens read-only as well
+            writable_dir(self.path / "logs", "the run directory's logs")
         self._writer = None
 
     # ---------------------------------------------------------------- life cycle

@@ -33,7 +33,7 @@ class LagrangeConfig:
     MAPPO-L's: its per-minibatch rule with α_λ = 1e-7, J_c over the episodes that ended."""
 
     rule: str = "mappo-l"  # node/lagrange.py's LAGRANGE_RULES: "mappo-l", "adam" or "pid"
-    init: float = 0.78  # λ₀
+    init: float = 0.78  # λ₀ (pid sets λ from its integral before the first update)
     lr: float = 1e-7  # mappo-l: α_λ per minibatch; adam: the step size per iteration
     kp: float = 0.1  # pid gains, on the error normalised by the limit
     ki: float = 0.01
@@ -179,7 +179,7 @@ def consensus_length(action_counts: list[int], input_dims: list[int]) -> int:
 class DecPGConfig:
     """The Safe Dec-PG-style update ([learner.dec_pg]; docs/algorithm.md). The paper's
     settings are not published in what we could reach; these were chosen on wireless_5x5
-    (docs/results.md)."""
+    (docs/results-history.md)."""
 
     step: float = 0.1  # α: θ_i ← Σ_j W_ij θ_j + α·y_i (the paper's figure: 0.1 to start)
     dual_lr: float = 0.05  # β of the dual step

@@ -77,6 +77,8 @@ def engine(tmp: Path) -> Podman:
     """podman with the test's own containers.conf, or a skip (a failure under CI)."""
     if shutil.which("podman") is None:
         unavailable("podman is not installed (apt-get install podman, as .ci/run does)")
+    if os.geteuid() != 0:  # the tests chown the install directory and signal containers
+        unavailable("the container tests need root podman (run them as root)")
     conf = tmp / "containers.conf"
     conf.write_text(CONTAINERS_CONF)
     podman = Podman({**os.environ, "CONTAINERS_CONF": str(conf)})
@@ -96,13 +98,12 @@ def base_image(podman: Podman, tmp: Path) -> str:
     if wanted:
         podman.run("pull", wanted, timeout=300)
         return wanted
-    if (
-        podman.run(
-            "pull", "docker.io/library/python:3.11-slim", check=False, timeout=120
-        ).returncode
-        == 0
-    ):
-        return "docker.io/library/python:3.11-slim"
+    slim = "docker.io/library/python:3.11-slim"
+    try:
+        if podman.run("pull", slim, check=False, timeout=120).returncode == 0:
+            return slim
+    except subprocess.TimeoutExpired:  # a registry that never answers: make the base here
+        pass
     return debootstrap_base(podman, tmp)
 
 

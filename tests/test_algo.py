@@ -89,10 +89,10 @@ def test_pid_lagrangian_on_the_error_normalised_by_the_limit():
     assert zero_limit.value == pytest.approx(3.0)
 
 
-def test_pid_integral_starts_at_zero_so_lambda0_weights_the_first_update_only():
+def test_pid_integral_starts_at_zero_so_its_first_step_sets_lambda_whatever_lambda0():
     lag = PidLambda(value=0.78, kp=0.0, ki=0.1, kd=0.0, error_clip=1.0)
-    assert lag.value == 0.78  # the first update's λ
-    lag.iteration_step(episode_cost=600.0, limit=25.0)  # e clipped to 1
+    assert lag.value == 0.78
+    lag.iteration_step(episode_cost=600.0, limit=25.0)  # e clipped to 1; before update 1
     assert lag.value == pytest.approx(0.1) and lag.integral == 1.0
 
 

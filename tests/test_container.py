@@ -1,7 +1,8 @@
-"""The container image: the Dockerfile parses and installs with setup.sh's own steps, the
-generated compose and Kubernetes files run the configured image as its user with every path
-their commands use mounted, and, where a container engine and a local base image exist, the
-image builds and runs `safehop tasks`."""
+"""The container image's parts: the Dockerfile's stages install with setup.sh's own steps,
+setup.sh names the index where the CPU torch is out of reach, the generated compose and
+Kubernetes files run the configured image as its user with every path their commands use
+mounted, and the manifests validate against the Kubernetes API schemas.
+tests/test_container_engine.py runs them in podman."""
 
 import json
 import os
@@ -101,8 +102,8 @@ def test_the_image_installs_with_setup_sh_and_its_torch_pin():
 
 
 def test_setup_sh_names_the_index_when_the_cpu_torch_is_out_of_reach(tmp_path):
-    """With no index that has torch==2.13.0+cpu, setup.sh fails naming it, and installs no
-    CUDA build in its place."""
+    """With no index that has torch==2.13.0+cpu, setup.sh fails naming it, before it
+    installs anything else."""
     shutil.copy(ROOT / "setup.sh", tmp_path / "setup.sh")
     shutil.copytree(ROOT / "requirements", tmp_path / "requirements")
     env = {k: v for k, v in os.environ.items() if not k.startswith("PIP_")}
@@ -118,8 +119,7 @@ def test_setup_sh_names_the_index_when_the_cpu_torch_is_out_of_reach(tmp_path):
     assert done.returncode == 3, done.stderr[-2000:]
     assert "could not install torch==2.13.0+cpu" in done.stderr
     assert "http://127.0.0.1:9/whl/cpu" in done.stderr and "SAFEHOP_TORCH_INDEX" in done.stderr
-    found = list((tmp_path / ".venv").glob("lib/python*/site-packages/torch"))
-    assert not found
+    assert not list((tmp_path / ".venv").glob("lib/python*/site-packages/mujoco"))
 
 
 def test_setup_sh_refuses_an_unknown_install_kind_before_touching_anything(tmp_path):

@@ -37,13 +37,14 @@ SETTINGS = {  # tests/cluster_util.py's small run, three iterations
 
 
 @pytest.fixture(scope="module")
-def image(tmp_path_factory) -> tuple[Podman, str]:
+def image(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("podman")
     podman = engine(tmp)
     base = base_image(podman, tmp)
     seconds = build(podman, ROOT, TAG, base, tmp)
     REPORT.append(f"built {TAG} from {base} in {seconds:.0f} s: {image_mb(podman, TAG):.0f} MB")
-    return podman, TAG
+    yield podman, TAG
+    podman.run("image", "prune", "-f", check=False)  # the layers of earlier builds
 
 
 def test_docker_run_image_train_writes_its_run_on_the_named_volume(image):

@@ -234,3 +234,12 @@ def test_a_process_makes_its_directories_or_names_the_path_and_user(tmp_path):
     assert "uid 65534" in done.stderr and "Permission denied" in done.stderr
     assert not (locked / "run").exists()
     locked.rmdir()
+
+
+def test_systemd_makes_a_state_directory_only_under_var_lib():
+    from deploy.generate import _state_directory
+
+    assert _state_directory("/var/lib/safehop") == ["StateDirectory=safehop"]
+    assert _state_directory("/var/lib/team/safehop") == ["StateDirectory=team/safehop"]
+    assert _state_directory("/srv/safehop") == []  # the processes make it themselves
+    assert _state_directory("/var/lib") == []
