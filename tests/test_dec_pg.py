@@ -116,6 +116,7 @@ def test_safe_dec_pg_needs_discrete_actions_and_the_global_view():
         load_config(None, {"task": "ant_2x4", "preset": "safe-dec-pg"})
 
 
+@pytest.mark.cluster
 def test_safe_dec_pg_on_the_secure_cluster_equals_in_process_and_resumes(tmp_path):
     start_run(run_cfg("zenoh", secure="usrpwd"), tmp_path / "zenoh").run(progress=False)
     start_run(run_cfg("inproc"), tmp_path / "inproc").run(progress=False)

@@ -37,6 +37,7 @@ def test_agents_are_grouped_and_named_once():
         load_config(None, {"agents_per_process": 0})
 
 
+@pytest.mark.cluster
 def test_a_killed_host_of_three_agents_is_restarted_and_the_run_is_unchanged(tmp_path, reference):
     started = time.time()
     run = start_run(cfg("zenoh", **OVER, steps=960, agents_per_process=3), tmp_path / "hosted")
@@ -87,6 +88,7 @@ def test_the_cpu_split_charges_a_nested_activity_to_itself_only():
     assert parts[CpuSplit.OUTSIDE] < 0.02
 
 
+@pytest.mark.cluster
 def test_a_secure_run_gives_each_hosted_agent_its_own_credentials(tmp_path, reference):
     over = {**OVER, "steps": 960, "agents_per_process": 2, "secure": "usrpwd"}
     run = start_run(cfg("zenoh", **over), tmp_path / "secure")
@@ -96,6 +98,7 @@ def test_a_secure_run_gives_each_hosted_agent_its_own_credentials(tmp_path, refe
     assert deterministic(rows) == deterministic(reference.read_metrics())
 
 
+@pytest.mark.cluster
 def test_a_sequential_update_longer_than_the_step_wait_does_not_stall_the_next_step(tmp_path):
     # 6 agents update one after another for several seconds, beyond the nodes' 2 x 2 s wait
     # for a step: the first states after training come only once the last agent has acted

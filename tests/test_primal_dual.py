@@ -99,6 +99,7 @@ def test_primal_dual_needs_discrete_actions_and_runs_the_reference_s_settings():
     assert given.rollout_length == 24
 
 
+@pytest.mark.cluster
 def test_primal_dual_on_the_secure_cluster_equals_in_process_and_resumes(tmp_path):
     start_run(run_cfg("zenoh", secure="usrpwd"), tmp_path / "zenoh").run(progress=False)
     start_run(run_cfg("inproc"), tmp_path / "inproc").run(progress=False)

@@ -165,6 +165,7 @@ def test_the_pettingzoo_view_takes_integer_actions():
     assert set(rewards.values()) == {0.0} and infos["agent_0"]["cost"] == 0.0
 
 
+@pytest.mark.cluster
 def test_a_categorical_policy_learns_on_the_cluster_as_in_process(tmp_path):
     over = {
         "task": "wireless_2x3",
