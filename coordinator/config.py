@@ -66,6 +66,10 @@ PRIMAL_DUAL_SETTINGS = {
     "hidden": 256,
 }
 
+# MACPO's scripts/train_mujoco.sh: one epoch of 40 minibatches (--ppo_epoch 1
+# --num_mini_batch 40), each minibatch one constrained step
+MACPO_SETTINGS = {"epochs": 1, "minibatches": 40}
+
 # Safe Dec-PG publishes no settings we could reach; the primal-dual run's budget and
 # rollouts, so that the two networked presets compare at one cost
 DEC_PG_SETTINGS = {"steps": 800 * 16 * 12, "rollout_length": 12}
@@ -78,8 +82,14 @@ PRESETS: dict[str, Preset] = {
     "mappo": Preset("simultaneous", "ppo", "diameter", "simultaneous updates, global view"),
     "ippo": Preset("simultaneous", "ppo", 0, "simultaneous updates, local view"),
     "hatrpo": Preset("sequential", "hatrpo", "diameter", "sequential trust-region steps"),
-    "macpo": Preset("sequential", "macpo", "diameter", "sequential constrained (CPO) steps"),
-    "scal-macpo": Preset("sequential", "macpo", None, "κ-hop MACPO"),
+    "macpo": Preset(
+        "sequential",
+        "macpo",
+        "diameter",
+        "sequential constrained (CPO) steps",
+        settings=MACPO_SETTINGS,
+    ),
+    "scal-macpo": Preset("sequential", "macpo", None, "κ-hop MACPO", settings=MACPO_SETTINGS),
     # main_wireless.py: 800 updates of 15 twelve-step trajectories (ours: one episode of each
     # of the 16 copies), one critic and one actor step per update, lr 5e-4, gradients
     # clipped at 1

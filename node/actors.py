@@ -12,6 +12,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from node.config import LINEAR_POLICY_RULES, LearnerConfig
+from node.fisher import PlanJacobian
 from simulator.interface import ActionSpace, Box, Discrete
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -126,6 +127,22 @@ class GaussianActor(nn.Module):
         shift = ((mean - old_mean) * torch.exp(-log_std)).square()
         return 0.5 * (var_ratio + shift - 1).sum(-1) + (log_std - old_log_std).sum()
 
+    @torch.no_grad()
+    def fisher_product(self, obs: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """V [k, P] ↦ F V: F the Fisher matrix at ``obs`` (the Hessian of the mean
+        KL(π_now ‖ π) at π_now) in ``parameters()`` order, σ's parameter first. The KL's
+        Hessian is 1/σ² in the mean and 2 in log σ, whatever the state (node/fisher.py)."""
+        jacobian = PlanJacobian(self._plan, obs)
+        weight = torch.exp(-2 * self.log_std()) / len(obs)
+        dlog_std = (1 - torch.sigmoid(self.std_param / self.x_coef)) / self.x_coef
+        std_diag, k = 2 * dlog_std.square(), self.std_param.numel()
+
+        def product(v: torch.Tensor) -> torch.Tensor:
+            mean_part = jacobian.vjp(jacobian.jvp(v[:, k:]) * weight)
+            return torch.cat([v[:, :k] * std_diag, mean_part], dim=1)
+
+        return product
+
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
     """A diagonal Gaussian's entropy from its log σ, summed over the last dimension."""
@@ -181,6 +198,20 @@ class CategoricalActor(nn.Module):
         """KL(π_old ‖ π) per state."""
         log_p = torch.log_softmax(run_plan(self._plan, obs), dim=-1)
         return (old.exp() * (old - log_p)).sum(-1)
+
+    @torch.no_grad()
+    def fisher_product(self, obs: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """V [k, P] ↦ F V, as GaussianActor's; the KL's Hessian in the logits is
+        diag(p) − ppᵀ."""
+        jacobian = PlanJacobian(self._plan, obs)
+        p = torch.softmax(jacobian.output, dim=-1) / len(obs)
+        probs = torch.softmax(jacobian.output, dim=-1)
+
+        def product(v: torch.Tensor) -> torch.Tensor:
+            u = jacobian.jvp(v)
+            return jacobian.vjp(p * u - p * (probs * u).sum(-1, keepdim=True))
+
+        return product
 
 
 Actor = GaussianActor | CategoricalActor

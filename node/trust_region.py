@@ -36,35 +36,38 @@ def set_flat(module: nn.Module, values: torch.Tensor) -> None:
 def conjugate_gradient(
     matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iterations: int, tol: float
 ) -> torch.Tensor:
-    """x with A x ≈ b for a symmetric positive definite A given as ``matvec``."""
-    x = torch.zeros_like(b)
-    r, p = b.clone(), b.clone()
-    rr = r @ r
+    """x with A x ≈ b for a symmetric positive definite A given as ``matvec`` on rows: for
+    one b [P], or for each row of b [k, P] at once (one product per iteration for all rows,
+    each row stopping when its own residual falls under ``tol``)."""
+    rows = b.reshape(-1, b.shape[-1])
+    x = torch.zeros_like(rows)
+    r, p = rows.clone(), rows.clone()
+    rr = (r * r).sum(1)
     for _ in range(iterations):
-        if rr < tol:
+        active = rr >= tol
+        if not active.any():
             break
         ap = matvec(p)
-        alpha = rr / (p @ ap)
+        alpha = torch.where(active, rr / (p * ap).sum(1), 0.0)[:, None]
         x += alpha * p
         r -= alpha * ap
-        rr_new = r @ r
-        p = r + (rr_new / rr) * p
-        rr = rr_new
-    return x
+        rr_new = (r * r).sum(1)
+        p = torch.where(active[:, None], r + (rr_new / rr)[:, None] * p, p)
+        rr = torch.where(active, rr_new, rr)
+    return x.reshape(b.shape)
 
 
 def fisher_vector_product(
     actor: nn.Module, obs: torch.Tensor, damping: float
 ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """v ↦ (F + damping·I) v, with F the Hessian of the mean KL(π_now ‖ π) at π = π_now
-    (the Fisher matrix), by double backward."""
-    params = list(actor.parameters())
-    now = actor.snapshot(obs)
-    grad = flat(torch.autograd.grad(actor.kl_from(now, obs).mean(), params, create_graph=True))
+    """v ↦ (F + damping·I) v for one v [P] or each row of v [k, P], with F the Fisher
+    matrix at ``obs``: the Hessian of the mean KL(π_now ‖ π) at π = π_now, which the
+    policy gives in Gauss-Newton form (``fisher_product``, node/fisher.py)."""
+    fisher = actor.fisher_product(obs)
 
     def product(v: torch.Tensor) -> torch.Tensor:
-        hv = torch.autograd.grad(grad @ v, params, retain_graph=True)
-        return flat(hv) + damping * v
+        rows = v.reshape(-1, v.shape[-1])
+        return (fisher(rows) + damping * rows).reshape(v.shape)
 
     return product
 
@@ -233,8 +236,8 @@ class MACPO(HATRPO):
             cost = self.surrogate(actor, part, mi, ci)
             b = flat(torch.autograd.grad(cost, params))
             fvp = fisher_vector_product(actor, part.obs, tr.damping)
-            u = conjugate_gradient(fvp, g, tr.cg_iterations, tr.cg_residual_tol)
-            v = conjugate_gradient(fvp, b, tr.cg_iterations, tr.cg_residual_tol)
+            both = torch.stack([g, b])  # u = F⁻¹g and v = F⁻¹b in one solve
+            u, v = conjugate_gradient(fvp, both, tr.cg_iterations, tr.cg_residual_tol)
             sol = cpo_step(u, v, g, b, c, cpo.kl_threshold, cpo.eps)
             step = sol.step
             norm = float(step.norm())

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from coordinator.config import load_config
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from node.actors import CategoricalActor, GaussianActor
@@ -29,9 +30,53 @@ def test_conjugate_gradient_solves_a_symmetric_positive_definite_system():
     q = torch.randn(12, 12, generator=g, dtype=torch.float64)
     a = q @ q.T + 12 * torch.eye(12, dtype=torch.float64)
     b = torch.randn(12, generator=g, dtype=torch.float64)
-    x = conjugate_gradient(lambda v: a @ v, b, iterations=12, tol=1e-20)
+    x = conjugate_gradient(lambda v: v @ a, b, iterations=12, tol=1e-20)
     assert torch.allclose(a @ x, b, atol=1e-9)
     assert torch.allclose(x, torch.linalg.solve(a, b), atol=1e-9)
+
+
+def test_conjugate_gradient_on_rows_solves_each_row_as_alone():
+    """Rows solved together take the steps each takes alone, a row that has converged
+    stopping where it would alone (the second right-hand side is an eigenvector: one
+    step)."""
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(12, 12, generator=g, dtype=torch.float64)
+    a = q @ q.T + 12 * torch.eye(12, dtype=torch.float64)
+    eigenvector = torch.linalg.eigh(a)[1][:, 0]
+    b = torch.stack([torch.randn(12, generator=g, dtype=torch.float64), eigenvector])
+    both = conjugate_gradient(lambda v: v @ a, b, iterations=5, tol=1e-20)
+    for row, together in zip(b, both):
+        alone = conjugate_gradient(lambda v: v @ a, row, iterations=5, tol=1e-20)
+        assert torch.allclose(together, alone, rtol=1e-12, atol=1e-14)
+    assert torch.allclose(a @ both[1], b[1], atol=1e-12)
+
+
+def _double_backward_fisher(actor, obs, v):
+    """The Hessian of the mean KL(π_now ‖ π) at π_now times v, by autograd's double
+    backward (how MACPO's and HARL's code compute it)."""
+    params = list(actor.parameters())
+    kl = actor.kl_from(actor.snapshot(obs), obs).mean()
+    grad = flat(torch.autograd.grad(kl, params, create_graph=True))
+    return flat(torch.autograd.grad(grad @ v, params))
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "categorical", "linear"])
+def test_the_gauss_newton_fisher_product_is_the_double_backward_hessian(kind):
+    """node/fisher.py's J and Jᵀ by hand give autograd's Hessian of the KL to rounding,
+    for each of several vectors at once."""
+    torch.manual_seed(1)
+    cfg = LearnerConfig(hidden=8, update="safe-dec-pg" if kind == "linear" else "ppo")
+    actor = GaussianActor(OBS, ACT, cfg) if kind == "gaussian" else CategoricalActor(OBS, 4, cfg)
+    actor.double()
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    obs = torch.randn(32, OBS, dtype=torch.float64)
+    size = flat(actor.parameters()).numel()
+    vs = torch.randn(3, size, dtype=torch.float64)
+    together = fisher_vector_product(actor, obs, damping=0.0)(vs)
+    for v, fv in zip(vs, together):
+        assert torch.allclose(fv, _double_backward_fisher(actor, obs, v), rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["gaussian", "categorical"])
@@ -211,3 +256,12 @@ def test_scal_macpo_resumed_equals_unbroken(tmp_path):
     resume_run(tmp_path / "cut", steps=1200).run(progress=False)
     got = deterministic(RunDir(tmp_path / "cut").read_metrics())
     assert got == deterministic(RunDir(tmp_path / "whole").read_metrics())
+
+
+def test_macpo_runs_its_scripts_epochs_and_minibatches_unless_told_otherwise():
+    """MACPO's train_mujoco.sh: --ppo_epoch 1 --num_mini_batch 40, over the profile's."""
+    ran = load_config(None, {"preset": "macpo"}).learner
+    assert (ran.epochs, ran.minibatches) == (1, 40)
+    told = load_config(None, {"preset": "scal-macpo", "learner.minibatches": 8}).learner
+    assert (told.epochs, told.minibatches) == (1, 8)
+    assert load_config(None, {"preset": "mappo-l"}).learner.epochs == 5
