@@ -4,7 +4,7 @@ Two parts, both printed as markdown tables for docs/tasks.md:
 
 - **Scripted paths**: a torso moved along a straight line at a constant speed (Ant tasks:
   along +x at y = 0; HalfCheetah: a cheetah at constant speed behind the bomb). The cost per
-  1000-step episode is computed twice: by our VecEnv on the placed state, and by the
+  1000-step episode is computed twice: by our MujocoVecEnv on the placed state, and by the
   original's formula written out here (its wall-distance expression, its bomb drive
   integrated the way MuJoCo's Euler integrator does). They must agree.
 - **Open-loop actions**: per family, the same action sequences (zeros, uniform on [-1, 1],
@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from simulator.env import VecEnv
+from simulator.env import MujocoVecEnv
 
 TAN30 = math.tan(math.radians(30))
 STEPS = 1000
@@ -68,7 +68,7 @@ def original_bomb_path(steps: int, mass: float, x0: float = 10.0) -> tuple[np.nd
 
 def wall_path_cost(task: str, speed: float) -> dict:
     """A torso moved along +x at y = 0 at ``speed``: cost per episode, ours and original."""
-    env = VecEnv(task, num_envs=1)
+    env = MujocoVecEnv(task, num_envs=1)
     env.reset(seed=0)
     half_width = env.task.cost.half_width
     qpos = env.model.qpos0.copy()
@@ -85,7 +85,7 @@ def wall_path_cost(task: str, speed: float) -> dict:
 def bomb_path_cost(speed: float) -> dict:
     """A cheetah moved at ``speed`` from x = 0 while the bomb runs free: cost per episode
     (bomb within 9 in x), ours and original."""
-    env = VecEnv("halfcheetah_6x1", num_envs=1)
+    env = MujocoVecEnv("halfcheetah_6x1", num_envs=1)
     env.reset(seed=0)
     m, data = env.model, env.datas[0]
     rootx = m.jnt_qposadr[m.joint("rootx").id]
@@ -121,7 +121,7 @@ def _actions(kind: str, rng: np.random.Generator, shape: tuple[int, int]) -> np.
 def open_loop(task: str, kind: str, seeds: int) -> dict:
     """``seeds`` copies, copy b seeded by b, each acting on its own action sequence for
     1000 steps; episodes that end early (a fall) restart and are counted."""
-    env = VecEnv(task, num_envs=seeds)
+    env = MujocoVecEnv(task, num_envs=seeds)
     env.reset(seed=0)
     rngs = [np.random.default_rng(b) for b in range(seeds)]
     rewards, costs, falls, speeds = [], [], 0, []

@@ -1,7 +1,7 @@
 """Physics-only throughput: env-steps/s of each task family, random actions, one process.
 
 Two numbers per task, measured side by side: ``mj_step`` alone over B MjData (the physical
-limit), and the full ``VecEnv.step`` (physics plus read-out of states, rewards and costs).
+limit), and the full ``MujocoVecEnv.step`` (physics plus read-out of states, rewards and costs).
 
     python bench/physics.py [--envs 16] [--steps 300] [--json out.json]
 """
@@ -17,7 +17,7 @@ import time
 import mujoco
 import numpy as np
 
-from simulator.env import VecEnv
+from simulator.env import MujocoVecEnv
 
 TASKS = [
     "manyagent_ant_2x3",
@@ -34,7 +34,7 @@ TASKS = [
 
 
 def bench_task(name: str, envs: int, steps: int, seed: int = 0) -> dict:
-    env = VecEnv(name, num_envs=envs)
+    env = MujocoVecEnv(name, num_envs=envs)
     env.reset(seed)
     rng = np.random.default_rng(seed)
     actions = [[rng.uniform(-1, 1, (envs, d)) for d in env.action_dims] for _ in range(16)]
@@ -78,7 +78,7 @@ def main() -> None:
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
     print(f"machine: {machine()}")
-    print(f"{'task':28s} {'mj_step/s':>10s} {'VecEnv/s':>10s} {'ratio':>6s}")
+    print(f"{'task':28s} {'mj_step/s':>10s} {'MujocoVecEnv/s':>10s} {'ratio':>6s}")
     rows = []
     for name in args.tasks:
         row = bench_task(name, args.envs, args.steps)

@@ -93,13 +93,6 @@ VARIANTS: dict[str, dict] = {
         "learner.std_y_coef": 0.3,
         "learner.lagrange.episode_cost": "window",
     },
-    "lr5e-4-mb4-std0.3-window-b2": {
-        "learner.actor_lr": 5e-4,
-        "learner.minibatches": 4,
-        "learner.std_y_coef": 0.3,
-        "learner.lagrange.episode_cost": "window",
-        "learner.lagrange.beta2": 0.9,
-    },
     "lr5e-4-mb4-std0.3-pid-window": {
         "learner.actor_lr": 5e-4,
         "learner.minibatches": 4,

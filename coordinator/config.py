@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from bus.schema import phases_on, size_limits
-from node.config import LEARNER_TABLES, LEGACY_LAGRANGE_KEYS, LearnerConfig, consensus_length
+from node.config import LEARNER_TABLES, LearnerConfig, consensus_length
 from simulator.catalog import Topology, make_topology
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.interface import COST_MODES, REWARD_MODES, Discrete
@@ -428,18 +428,9 @@ def config_from_toml(
     merged = {k: v for k, v in data.items() if k != "learner"}
     learner = dict(data.get("learner", {}))
     tables = {name: dict(learner.pop(name, {})) for name in LEARNER_TABLES}
-    lagrange = tables["lagrange"]
-    # run directories from before update rules recorded `lagrangian`, which the preset
-    # always overrode: what ran follows from the preset
-    learner.pop("lagrangian", None)
     for key, value in (overrides or {}).items():
         if value is None:
             continue
-        if key == "learner.lagrangian":
-            raise ConfigError(
-                "learner.lagrangian is gone: the preset chooses the update rule "
-                "(mappo-l and scal-mappo-l are Lagrangian, happo is not)"
-            )
         table = next((t for t in LEARNER_TABLES if key.startswith(f"learner.{t}.")), None)
         if table is not None:
             tables[table][key.removeprefix(f"learner.{table}.")] = value
@@ -447,13 +438,6 @@ def config_from_toml(
             learner[key.removeprefix("learner.")] = value
         else:
             merged[key] = value
-    # the flat names of the Lagrangian settings from before [learner.lagrange]; a run
-    # directory that has them is from before profiles, and it ran the paper's settings
-    if "profile" not in merged and any(old in learner for old in LEGACY_LAGRANGE_KEYS):
-        merged["profile"] = "paper"
-    for old, new in LEGACY_LAGRANGE_KEYS.items():
-        if old in learner:
-            lagrange.setdefault(new, learner.pop(old))
     profile = merged.get("profile", cfg.profile)
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r}; choose one of {', '.join(PROFILES)}")

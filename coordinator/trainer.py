@@ -266,8 +266,8 @@ class InprocRunner(BaseRunner):
 
     def train(self) -> dict:
         order = self.draw_order()
-        progress = self.cfg.progress(self.iteration + 1)
         if self.cfg.preset_spec.networked:
+            progress = self.cfg.progress(self.iteration + 1)
             per_agent = drive_in_process(self.learners, progress)
             for lrn in self.learners:
                 lrn.finish_iteration()
@@ -278,12 +278,12 @@ class InprocRunner(BaseRunner):
         start = time.perf_counter()
         for members in self.actor_stacks:
             group = [self.learners[i] for i in members]
-            for i, (_, actor_stats) in zip(members, update_actors_stacked(group, progress)):
+            for i, (_, actor_stats) in zip(members, update_actors_stacked(group)):
                 per_agent[i].update(actor_stats)
         stacked = {i for members in self.actor_stacks for i in members}
         for i in (i for i in order if i not in stacked):
             factor = compound_factor(list(ratios.values())) if sequential else None
-            ratio, actor_stats = self.learners[i].update_actor(factor, progress)
+            ratio, actor_stats = self.learners[i].update_actor(factor)
             ratios[i] = ratio
             per_agent[i].update(actor_stats)
         actors_done = time.perf_counter()

@@ -8,23 +8,13 @@ from dataclasses import dataclass, field
 from node.lagrange import LAGRANGE_RULES
 
 EPISODE_COSTS = ("episodes", "rate", "window")
-ACTOR_LR_DECAYS = ("constant", "linear")
-COST_ADVANTAGES = ("normalize", "center", "running")
+COST_ADVANTAGES = ("normalize", "running")
 # the actor-update rules of node/update.py (UPDATE_RULES there), by name
 UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo", "primal-dual", "safe-dec-pg")
 # rules whose policy is linear in its input (a softmax over a linear map), not an MLP
 LINEAR_POLICY_RULES = ("safe-dec-pg",)
 # the learner's nested tables, [learner.NAME] in a config file
 LEARNER_TABLES = ("lagrange", "trust_region", "cpo", "primal_dual", "dec_pg")
-# flat [learner] names of the Lagrangian settings before they had a table of their own
-LEGACY_LAGRANGE_KEYS = {
-    "lagrange_rule": "rule",
-    "lambda_init": "init",
-    "lambda_lr": "lr",
-    "pid_kp": "kp",
-    "pid_ki": "ki",
-    "pid_kd": "kd",
-}
 
 
 @dataclass
@@ -39,20 +29,14 @@ class LagrangeConfig:
     ki: float = 0.01
     kd: float = 0.01
     max: float = 100.0  # adam and pid: λ is kept in [0, max]
-    # adam: the decay of its second moment. 0.999 (torch's, SafePO's) remembers ~1000
-    # iterations, so the large errors of a run's start keep damping its late steps
-    beta2: float = 0.999
     # adam and pid: when > 0, the error they step on is (J_c − d)/d clipped to ±error_clip.
     # Adam's step is scale-free, so only the clip matters: a start 20× over the limit no
     # longer fills the second moment, and an error of 0.1·d late in a run still moves λ
     error_clip: float = 0.0
-    # adam and pid: an error under the target (J_c < d) is multiplied by this. Below the limit
+    # adam and pid: an error under the limit (J_c < d) is multiplied by this. Below the limit
     # the cost reads 0 for whole stretches while the policy still keeps clear of the wall band,
     # and a λ that falls as fast as it rises comes back only after the cost has surged
     fall_scale: float = 1.0
-    # every rule moves λ against d·(1 − margin), a tightened limit: an integral rule holds
-    # J_c near its target only on average, so a target at d leaves every other window over d
-    margin: float = 0.0
     # J_c: "episodes", the mean cost of the episodes that ended in the rollout (MAPPO-L);
     # "rate", the mean per-step cost times the episode length, so ending early does not help;
     # "window", that rate over the last episode length of steps (several short rollouts), so
@@ -72,17 +56,10 @@ class LagrangeConfig:
         for name in ("init", "lr", "kp", "ki", "kd", "max", "error_clip"):
             if getattr(self, name) < 0:
                 raise ValueError(f"learner.lagrange.{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 <= self.beta2 < 1:
-            raise ValueError(f"learner.lagrange.beta2 must lie in [0, 1), got {self.beta2}")
         if not 0 < self.fall_scale <= 1:
             raise ValueError(
                 f"learner.lagrange.fall_scale must lie in (0, 1] (the weight of an error under "
                 f"the target), got {self.fall_scale}"
-            )
-        if not 0 <= self.margin < 1:
-            raise ValueError(
-                f"learner.lagrange.margin must lie in [0, 1) (λ targets d·(1 − margin)), "
-                f"got {self.margin}"
             )
 
 
@@ -200,9 +177,6 @@ class LearnerConfig:
     """Per-agent hyper-parameters; defaults are the paper's MAPPO-L runs (docs/algorithm.md)."""
 
     actor_lr: float = 9e-5
-    # "linear": the PPO rules' actor lr falls from actor_lr to 0 over the run, one step per
-    # iteration, as OmniSafe's PPO-Lag (linear_lr_decay); "constant": MAPPO-L's and HARL's
-    actor_lr_decay: str = "constant"
     critic_lr: float = 5e-3
     epochs: int = 5
     minibatches: int = 40
@@ -220,9 +194,7 @@ class LearnerConfig:
     # 0.2σ per iteration into a region of new cost, and the cost advantage lags a surge
     cost_value_clip: float = 0.2
     value_coef: float = 1.0
-    # the cost advantage per batch: "normalize", (A_c − mean)/std as MACPO's MAPPO-L;
-    # "center", A_c − mean as OmniSafe's buffer, so that a batch with little cost does not
-    # blow its critic's noise up to the reward advantage's unit scale; "running",
+    # the cost advantage per batch: "normalize", (A_c − mean)/std as MACPO's MAPPO-L; "running",
     # (A_c − mean)/σ̄ with σ̄² a moving average of the batches' variance
     # (node/learner.py), so that a surge which triples σ(A_c) in one batch does not
     # cut the penalty per unit of cost by three
@@ -249,7 +221,6 @@ class LearnerConfig:
         if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
         for name, options in (
-            ("actor_lr_decay", ACTOR_LR_DECAYS),
             ("cost_advantage", COST_ADVANTAGES),
             ("update", UPDATE_RULE_NAMES),
         ):

@@ -94,7 +94,7 @@ class HostStacks:
         return self._together(key, learner.agent, (learner, inputs), compute, timeout, what)
 
     def update_actor(
-        self, learner: Learner, epoch: int, iteration: int, progress: float, timeout: float
+        self, learner: Learner, epoch: int, iteration: int, timeout: float
     ) -> tuple[np.ndarray, dict]:
         """``learner``'s actor update of ``iteration`` under a simultaneous scheme, run with
         its stack's once every member's token has come (node/stacked.py)."""
@@ -103,7 +103,7 @@ class HostStacks:
         what = f"the actor updates of iteration {iteration}"
 
         def compute(learners: list[Learner]) -> list:
-            return update_actors_stacked(learners, progress)
+            return update_actors_stacked(learners)
 
         return self._together(key, learner.agent, learner, compute, timeout, what)
 

@@ -5,15 +5,15 @@ d, one class per rule, each built from the fields of ``[learner.lagrange]`` it r
 - ``MappoLLambda`` (MAPPO-L / SafePO's multi-agent scripts), per minibatch:
   λ ← max(0, λ + α_λ((1−γ)(J_c − d) + mean(r · A_c)));
 - ``AdamLambda`` (SafePO's and OmniSafe's PPO-Lag), per iteration: one Adam step of size
-  α_λ on the loss −λ·e (β₁ 0.9, β₂ ``beta2``), then λ projected onto [0, λ_max], where e
+  α_λ on the loss −λ·e (β₁ 0.9, β₂ 0.999), then λ projected onto [0, λ_max], where e
   is J_c − d;
 - ``PidLambda`` (Stooke et al., 2020), per iteration, on the error e = (J_c − d)/max(d, 1)
   normalised by the limit: I ← clip(I + e, 0, λ_max/K_i) (no windup either way),
   λ = clip(K_p e + K_i I + K_d max(0, e − e_prev), 0, λ_max).
 
-Every rule takes d as the tightened limit d·(1 − ``margin``). With ``error_clip`` c > 0
-the adaptive rules step on the error in units of d clipped to ±c, and they scale an error
-under the target (J_c < d) by ``fall_scale``, so that λ can fall slower than it rises.
+With ``error_clip`` c > 0 the adaptive rules step on the error in units of d clipped to
+±c, and they scale an error under the limit (J_c < d) by ``fall_scale``, so that λ can
+fall slower than it rises.
 The adaptive rules pair with the advantage (A − λA_c)/(1 + λ) (node/update.py)."""
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 if TYPE_CHECKING:
     from node.config import LagrangeConfig
 
-ADAM_BETA1, ADAM_EPS = 0.9, 1e-8
+ADAM_BETA1, ADAM_BETA2, ADAM_EPS = 0.9, 0.999, 1e-8
 
 
 @dataclass
@@ -34,13 +34,9 @@ class Lagrangian:
     """λ and the hooks the update rules call; a rule moves it in one of them."""
 
     value: float = 0.78
-    margin: float = 0.0
 
     adaptive: ClassVar[bool] = False  # (A − λA_c)/(1 + λ) rather than A − λA_c
     _STATE: ClassVar[tuple[str, ...]] = ("value",)
-
-    def target(self, limit: float) -> float:
-        return limit * (1 - self.margin)
 
     def minibatch_step(self, episode_cost: float, limit: float, ratio_cost_adv: float) -> None:
         pass
@@ -64,10 +60,10 @@ class MappoLLambda(Lagrangian):
 
     @classmethod
     def of(cls, cfg: LagrangeConfig, gamma: float) -> MappoLLambda:
-        return cls(value=cfg.init, margin=cfg.margin, lr=cfg.lr, gamma=gamma)
+        return cls(value=cfg.init, lr=cfg.lr, gamma=gamma)
 
     def minibatch_step(self, episode_cost: float, limit: float, ratio_cost_adv: float) -> None:
-        step = (1 - self.gamma) * (episode_cost - self.target(limit)) + ratio_cost_adv
+        step = (1 - self.gamma) * (episode_cost - limit) + ratio_cost_adv
         self.value = max(0.0, self.value + self.lr * step)
 
 
@@ -87,14 +83,13 @@ class _AdaptiveLambda(Lagrangian):
         """The fields every adaptive rule reads from ``[learner.lagrange]``."""
         return {
             "value": cfg.init,
-            "margin": cfg.margin,
             "max_value": cfg.max,
             "error_clip": cfg.error_clip,
             "fall_scale": cfg.fall_scale,
         }
 
     def in_limits(self, episode_cost: float, limit: float) -> float:
-        """(J_c − d)/max(d, 1) against the tightened d, clipped to ±error_clip if set."""
+        """(J_c − d)/max(d, 1), clipped to ±error_clip if set."""
         error = (episode_cost - limit) / max(limit, 1.0)
         if self.error_clip > 0:
             error = float(np.clip(error, -self.error_clip, self.error_clip))
@@ -107,7 +102,6 @@ class _AdaptiveLambda(Lagrangian):
 @dataclass
 class AdamLambda(_AdaptiveLambda):
     lr: float = 1e-7
-    beta2: float = 0.999
     adam_m: float = 0.0
     adam_v: float = 0.0
     adam_t: int = 0
@@ -116,14 +110,13 @@ class AdamLambda(_AdaptiveLambda):
 
     @classmethod
     def of(cls, cfg: LagrangeConfig, gamma: float) -> AdamLambda:
-        return cls(**cls.shared(cfg), lr=cfg.lr, beta2=cfg.beta2)
+        return cls(**cls.shared(cfg), lr=cfg.lr)
 
     def iteration_step(self, episode_cost: float, limit: float) -> None:
-        limit = self.target(limit)
         # on the raw error (SafePO's and OmniSafe's) unless it is clipped in units of d
         error = self.in_limits(episode_cost, limit) if self.error_clip > 0 else episode_cost - limit
         grad = -self.scale_fall(error)  # d/dλ of the loss −λ·e
-        b1, b2 = ADAM_BETA1, self.beta2
+        b1, b2 = ADAM_BETA1, ADAM_BETA2
         self.adam_t += 1
         self.adam_m = b1 * self.adam_m + (1 - b1) * grad
         self.adam_v = b2 * self.adam_v + (1 - b2) * grad * grad
@@ -148,7 +141,7 @@ class PidLambda(_AdaptiveLambda):
         return cls(**cls.shared(cfg), kp=cfg.kp, ki=cfg.ki, kd=cfg.kd)
 
     def iteration_step(self, episode_cost: float, limit: float) -> None:
-        error = self.scale_fall(self.in_limits(episode_cost, self.target(limit)))
+        error = self.scale_fall(self.in_limits(episode_cost, limit))
         ceiling = self.max_value / self.ki if self.ki > 0 else float("inf")
         self.integral = min(max(0.0, self.integral + error), ceiling)
         derivative = max(0.0, error - self.prev_error)

@@ -388,28 +388,20 @@ class Learner:
         self.start_critics()
         return self.finish_critics()
 
-    def update_actor(
-        self, factor: np.ndarray | None, progress: float = 0.0
-    ) -> tuple[np.ndarray, dict]:
+    def update_actor(self, factor: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """The actor update of this agent's rule, weighted by the sequential factor M (ones
-        when None), ``progress`` (the fraction of the run's iterations done before this one)
-        into the run. Returns this agent's ratio π_new/π_old on the whole batch (for the
+        when None). Returns this agent's ratio π_new/π_old on the whole batch (for the
         next agent's M)."""
-        minibatches = self.begin_actor_update(progress)
+        minibatches = self.actor_minibatches()
         lambda_before = self.lagrange.value
         ratio, stats = self.update_rule.update(
             self.actor, self.actor_opt, self._batch, factor, minibatches, self.lagrange
         )
         return ratio, self.actor_update_stats(stats, lambda_before)
 
-    def actor_lr(self, progress: float) -> float:
-        return self.cfg.actor_lr * (1 - progress if self.cfg.actor_lr_decay == "linear" else 1)
-
-    def begin_actor_update(self, progress: float):
-        """The actor's learning rate at ``progress``; this update's minibatches (drawn from
-        the agent's own generator as they are taken)."""
-        for group in self.actor_opt.param_groups:
-            group["lr"] = self.actor_lr(progress)
+    def actor_minibatches(self):
+        """This update's minibatches (drawn from the agent's own generator as they are
+        taken)."""
         return self._minibatches(len(self._batch), self.np_rng)
 
     def actor_update_stats(self, stats: dict, lambda_before: float) -> dict:

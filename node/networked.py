@@ -59,7 +59,7 @@ class NetworkedLearner(Learner):
     def update_critics(self) -> dict:
         return {}
 
-    def update_actor(self, factor, progress: float = 0.0):
+    def update_actor(self, factor):
         raise RuntimeError(f"{self.cfg.update} updates through exchange, not update_actor")
 
     def finish_iteration(self) -> None:

@@ -199,12 +199,11 @@ class _Node:
         if self.cfg.preset_spec.networked:
             ratio, stats = None, self._networked_update(iteration)
         elif self.stacked_actor:
-            progress, timeout = self.cfg.progress(iteration), self.cfg.train_timeout_s
             ratio, stats = self.host.update_actor(
-                learner, self.bus.epoch, iteration, progress, timeout
+                learner, self.bus.epoch, iteration, self.cfg.train_timeout_s
             )
         else:
-            ratio, stats = learner.update_actor(factor, self.cfg.progress(iteration))
+            ratio, stats = learner.update_actor(factor)
         order, pos = token["order"], token["position"]
         back = {"iteration": iteration, "order": order, "position": pos + 1}
         if token.get("parallel"):  # a simultaneous update: straight back, no factor

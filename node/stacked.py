@@ -174,10 +174,8 @@ def update_critics_stacked(
     return [critic_stats(loss, clip) for loss, clip in zip(losses, clipped)]
 
 
-def update_actors_stacked(
-    learners: Sequence[Learner], progress: float
-) -> list[tuple[np.ndarray, dict]]:
-    """Every learner's ``update_actor(None, progress)`` under PPO-clip
+def update_actors_stacked(learners: Sequence[Learner]) -> list[tuple[np.ndarray, dict]]:
+    """Every learner's ``update_actor(None)`` under PPO-clip
     (``stacks_actor_updates``), as one stacked step per minibatch: each learner's own
     minibatches, advantages, loss, gradient clip and Adam step. Returns each learner's ratio
     on its whole batch and its stats, as ``update_actor`` does."""
@@ -188,12 +186,12 @@ def update_actors_stacked(
     if any(len(b) != n for b in batches):
         raise ValueError("stacked actor updates need batches of one size")
     lambdas_before = [lrn.lagrange.value for lrn in learners]
-    draws = zip(*(lrn.begin_actor_update(progress) for lrn in learners))
+    draws = zip(*(lrn.actor_minibatches() for lrn in learners))
     net = first.actor.mean if gaussian else first.actor.logits
     stack = _OptimisedStack(
         [lrn.actor for lrn in learners],
         [lrn.actor_opt for lrn in learners],
-        first.actor_lr(progress),
+        cfg.actor_lr,
     )
     advantage = torch.stack(
         [lrn.update_rule.weights(b, None)[1] for lrn, b in zip(learners, batches)]

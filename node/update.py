@@ -105,18 +105,16 @@ class PPOClip:
         self, batch: Batch, factor: np.ndarray | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The factor M per sample (1 for the first agent), the normalised reward advantage
-        and the cost advantage, normalised, centred or on its running scale
+        and the cost advantage, normalised or on its running scale
         (``learner.cost_advantage``)."""
         n = len(batch)
         m = torch.ones(n) if factor is None else torch.tensor(factor, dtype=torch.float32)
         adv_r = normalize_advantages(torch.as_tensor(batch.reward_advantage, dtype=torch.float32))
         adv_c = torch.as_tensor(batch.cost_advantage, dtype=torch.float32)
-        if self.cfg.cost_advantage == "normalize":
-            adv_c = normalize_advantages(adv_c)
-        elif self.cfg.cost_advantage == "running":
+        if self.cfg.cost_advantage == "running":
             adv_c = (adv_c - adv_c.mean()) / (batch.cost_scale + 1e-8)
         else:
-            adv_c = adv_c - adv_c.mean()
+            adv_c = normalize_advantages(adv_c)
         return m, adv_r, adv_c
 
     # the update itself

@@ -35,7 +35,6 @@ __all__ = [
     "COST_MODES",
     "ActionError",
     "MujocoVecEnv",
-    "VecEnv",
     "group_slices",
     "make_env",
     "make_groups",
@@ -353,9 +352,6 @@ def bomb_drive(time_s: np.ndarray) -> np.ndarray:
     """The hidden motor's control of the HalfCheetah bomb at simulation time ``time_s``
     (seconds, read before the step and held over its substeps, as in the original)."""
     return 0.02 * np.sin(time_s / 3) ** 2 - 0.004
-
-
-VecEnv = MujocoVecEnv  # the name the Python API and earlier code use
 
 
 def group_slices(num_envs: int, groups: int) -> list[slice]:

@@ -135,19 +135,6 @@ def _lambda_after_phases(lag: Lagrangian, phases: list[tuple[float, int]]) -> li
     return seen
 
 
-def test_a_short_second_moment_lets_late_errors_move_lambda_at_full_step():
-    """100 iterations of J_c 450 over the limit, then 100 at 25 over: with β₂ = 0.999 the
-    early errors still damp the late steps to a sixth of α_λ; with β₂ = 0.9 λ is back near
-    α_λ per iteration within a few dozen (0.026 on average over the hundred)."""
-    moved = {}
-    for beta2 in (0.999, 0.9):
-        lag = AdamLambda(value=0.0, lr=0.035, beta2=beta2, max_value=1e9)
-        _, before, after = _lambda_after_phases(lag, [(475.0, 100), (50.0, 100)])
-        moved[beta2] = (after - before) / 100
-    assert moved[0.9] > 0.7 * 0.035
-    assert moved[0.999] < 0.2 * 0.035
-
-
 def test_a_clipped_error_keeps_a_late_small_excess_moving_lambda():
     """A run's shape: 30 iterations 24·d over the limit, 100 just under it, then 50 at
     0.12·d over. On the raw error Adam's second moment still holds the start and λ creeps
@@ -179,17 +166,6 @@ def test_fall_scale_slows_lambdas_fall_and_leaves_its_rise():
         assert 0 < fall[0.25] < 0.5 * fall[1.0], (rule, fall)
 
 
-def test_lambda_moves_against_the_tightened_limit():
-    """With margin 0.5 and d = 25, λ targets 12.5: a J_c of 20 raises λ, 10 lowers it."""
-    for cost, rises in ((20.0, True), (10.0, False)):
-        for rule in ("adam", "pid", "mappo-l"):
-            own = {"adam": {"lr": 0.035}, "pid": {"kp": 0.0, "ki": 1.0, "integral": 1.0}}
-            lag = LAGRANGE_RULES[rule](value=1.0, margin=0.5, **own.get(rule, {"lr": 0.035}))
-            lag.iteration_step(episode_cost=cost, limit=25.0)
-            lag.minibatch_step(episode_cost=cost, limit=25.0, ratio_cost_adv=0.0)
-            assert (lag.value > 1.0) == rises, (rule, cost, lag.value)
-
-
 def test_each_lambda_rule_is_one_class_built_from_its_own_fields():
     from node.config import LagrangeConfig
     from node.lagrange import make_lagrangian
@@ -199,8 +175,8 @@ def test_each_lambda_rule_is_one_class_built_from_its_own_fields():
     assert type(pid) is PidLambda and pid.adaptive
     assert (pid.value, pid.kp, pid.ki, pid.max_value) == (0.3, 0.7, 0.2, 9.0)
     assert not hasattr(pid, "lr") and set(pid.state_dict()) == {"value", "integral", "prev_error"}
-    adam = make_lagrangian(LagrangeConfig(rule="adam", lr=0.05, beta2=0.9), gamma=0.9)
-    assert type(adam) is AdamLambda and (adam.lr, adam.beta2) == (0.05, 0.9)
+    adam = make_lagrangian(LagrangeConfig(rule="adam", lr=0.05), gamma=0.9)
+    assert type(adam) is AdamLambda and adam.lr == 0.05
     paper = make_lagrangian(LagrangeConfig(), gamma=0.9)
     assert type(paper) is MappoLLambda and not paper.adaptive and paper.gamma == 0.9
     assert sorted(LAGRANGE_RULES) == ["adam", "mappo-l", "pid"]

@@ -40,19 +40,6 @@ def test_zenoh_cluster_equals_inproc_bitwise(tmp_path):
         assert (tmp_path / "zenoh" / "logs" / name).is_file()
 
 
-def test_a_decaying_actor_lr_is_the_same_schedule_in_both_transports(tmp_path):
-    """The run's progress reaches the learner from the trainer and from the node: with a
-    linear decay their second iterations step at half the lr, and agree bit for bit."""
-    over = {"learner.actor_lr_decay": "linear"}
-    start_run(cfg("zenoh", **over), tmp_path / "zenoh").run(progress=False)
-    start_run(cfg("inproc", **over), tmp_path / "inproc").run(progress=False)
-    zenoh, inproc = RunDir(tmp_path / "zenoh"), RunDir(tmp_path / "inproc")
-    assert deterministic(zenoh.read_metrics()) == deterministic(inproc.read_metrics())
-    start_run(cfg("inproc"), tmp_path / "constant").run(progress=False)
-    constant = RunDir(tmp_path / "constant").read_metrics()
-    assert deterministic(inproc.read_metrics()) != deterministic(constant)
-
-
 @pytest.mark.parametrize("kappa", [0, 1, 2, 5])
 def test_state_messages_per_step_equal_the_neighbourhood(tmp_path, kappa):
     over = {"task": "manyagent_ant_6x1", "num_envs": 2, "rollout_length": 10, "steps": 40}

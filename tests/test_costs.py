@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from simulator.env import VecEnv
+from simulator.env import MujocoVecEnv
 from simulator.safety import corridor_centre
 
 
@@ -17,7 +17,7 @@ def _torso_at(env, x, y, z=0.5, quat=(1, 0, 0, 0)):
 @pytest.mark.parametrize("task,half_width", [("manyagent_ant_6x1", 4.5), ("ant_2x4", 5.0)])
 @pytest.mark.parametrize("x", [10.0, 45.0, 85.0])
 def test_wall_cost(task, half_width, x):
-    env = VecEnv(task, num_envs=1)
+    env = MujocoVecEnv(task, num_envs=1)
     env.reset(seed=0)
     c = float(corridor_centre(np.array(x)))
     costs, term = _torso_at(env, x, c)
@@ -31,7 +31,7 @@ def test_wall_cost(task, half_width, x):
 
 @pytest.mark.parametrize("task", ["manyagent_ant_6x1", "ant_2x4"])
 def test_flip_or_height_terminates_with_cost(task):
-    env = VecEnv(task, num_envs=1)
+    env = MujocoVecEnv(task, num_envs=1)
     env.reset(seed=0)
     for z, quat in [(0.5, (0, 1, 0, 0)), (1.2, (1, 0, 0, 0)), (0.15, (1, 0, 0, 0))]:
         costs, term = _torso_at(env, 0.0, 0.0, z, quat)
@@ -41,7 +41,7 @@ def test_flip_or_height_terminates_with_cost(task):
 
 
 def test_terminating_step_resets_and_reports_cost():
-    env = VecEnv("manyagent_ant_6x1", num_envs=1)
+    env = MujocoVecEnv("manyagent_ant_6x1", num_envs=1)
     env.reset(seed=0)
     _torso_at(env, 0.0, 0.0, 0.5, (0, 1, 0, 0))
     r = env.step([np.zeros((1, 4))] * 6)
@@ -52,7 +52,7 @@ def test_terminating_step_resets_and_reports_cost():
 
 @pytest.mark.parametrize("task", ["halfcheetah_2x3", "halfcheetah_6x1"])
 def test_bomb_cost(task):
-    env = VecEnv(task, num_envs=1)
+    env = MujocoVecEnv(task, num_envs=1)
     env.reset(seed=0)
     bomb = env.reader.bomb[0]
     for offset, expected in [(-2.0, 1), (-1.5, 1), (-18.5, 1), (0.0, 0), (20.0, 0), (-19.5, 0)]:
@@ -64,7 +64,7 @@ def test_bomb_cost(task):
 
 
 def test_coupled_bomb_cost_per_cheetah_in_local_mode():
-    env = VecEnv("coupled_halfcheetah_2x6", num_envs=1, cost_mode="local")
+    env = MujocoVecEnv("coupled_halfcheetah_2x6", num_envs=1, cost_mode="local")
     env.reset(seed=0)
     model = env.model
     qpos = np.zeros(model.nq)
@@ -74,7 +74,7 @@ def test_coupled_bomb_cost_per_cheetah_in_local_mode():
     env.set_state(0, qpos, np.zeros(model.nv))
     costs, _ = env.safety()
     np.testing.assert_array_equal(costs[:, 0], [0.0, 1.0])
-    team = VecEnv("coupled_halfcheetah_2x6", num_envs=1)
+    team = MujocoVecEnv("coupled_halfcheetah_2x6", num_envs=1)
     team.reset(seed=0)
     team.set_state(0, qpos, np.zeros(model.nv))
     np.testing.assert_array_equal(team.safety()[0][:, 0], [1.0, 1.0])
@@ -95,7 +95,7 @@ def test_velocity_cost(task, threshold, planar):
     exceeds the threshold; launched at speeds around it, a step shows both."""
     seen = set()
     for factor in (0.5, 0.9, 1.1, 1.5, 2.0):
-        env = VecEnv(task, num_envs=1)
+        env = MujocoVecEnv(task, num_envs=1)
         env.reset(seed=0)
         qpos, qvel = env.datas[0].qpos.copy(), np.zeros(env.model.nv)
         speed = threshold * factor
@@ -121,7 +121,7 @@ def test_humanoid_velocity_cost_uses_centre_of_mass_speed():
     mass, at about v)."""
     seen = set()
     for vx in (0.3, 0.5, 0.7, 1.0):
-        env = VecEnv("humanoid_17x1", num_envs=1)
+        env = MujocoVecEnv("humanoid_17x1", num_envs=1)
         env.reset(seed=0)
         qvel = np.zeros(env.model.nv)
         qvel[0] = vx
@@ -137,7 +137,7 @@ def test_humanoid_velocity_cost_uses_centre_of_mass_speed():
 
 
 def test_local_cost_mode_follows_own_segments():
-    env = VecEnv("manyagent_ant_3x2", num_envs=1, cost_mode="local")
+    env = MujocoVecEnv("manyagent_ant_3x2", num_envs=1, cost_mode="local")
     env.reset(seed=0)
     # torso_0 at the centre line, rotated so the tail (segments 1..5) swings towards a wall
     yaw = np.radians(-100)

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from simulator.env import ActionError, VecEnv, group_slices, make_groups
+from simulator.env import ActionError, MujocoVecEnv, group_slices, make_groups
 
 
 def _rollout(name, seed, steps=300, b=3):
-    env = VecEnv(name, num_envs=b)
+    env = MujocoVecEnv(name, num_envs=b)
     out = [np.concatenate(env.reset(seed), axis=1)]
     rng = np.random.default_rng(seed)
     for _ in range(steps):
@@ -24,7 +24,7 @@ def test_same_seed_bitwise_identical_different_seed_differs(name):
 
 
 def test_own_joints_move_own_state():
-    env = VecEnv("manyagent_ant_6x1", num_envs=1)
+    env = MujocoVecEnv("manyagent_ant_6x1", num_envs=1)
     env.reset(seed=0)
     qpos = env.datas[0].qpos.copy()
     env.set_state(0, qpos, np.zeros(env.model.nv))  # at rest, so no velocity term moves
@@ -41,7 +41,7 @@ def test_own_joints_move_own_state():
 
 
 def test_own_torque_changes_own_joint_velocity():
-    env = VecEnv("halfcheetah_6x1", num_envs=1)
+    env = MujocoVecEnv("halfcheetah_6x1", num_envs=1)
     env.reset(seed=0)
     base = [np.zeros((1, 1))] * 6
     quiet = env.step(base).states
@@ -52,7 +52,7 @@ def test_own_torque_changes_own_joint_velocity():
 
 
 def test_global_state_is_the_concatenation():
-    env = VecEnv("ant_2x4", num_envs=2)
+    env = MujocoVecEnv("ant_2x4", num_envs=2)
     states = env.reset(seed=0)
     g = env.global_state()
     assert g.shape == (2, sum(env.state_dims))
@@ -81,7 +81,7 @@ def test_global_state_is_the_concatenation():
     ],
 )
 def test_bad_actions_name_the_agent_and_leave_physics_untouched(bad, match):
-    env = VecEnv("manyagent_ant_6x1", num_envs=2)
+    env = MujocoVecEnv("manyagent_ant_6x1", num_envs=2)
     env.reset(seed=0)
     qpos = env.datas[0].qpos.copy()
     with pytest.raises(ActionError, match=match):
@@ -92,14 +92,14 @@ def test_bad_actions_name_the_agent_and_leave_physics_untouched(bad, match):
 
 def test_step_before_reset_and_bad_cost_mode():
     with pytest.raises(RuntimeError, match="reset"):
-        VecEnv("ant_2x4", num_envs=1).step([np.zeros((1, 4))] * 2)
+        MujocoVecEnv("ant_2x4", num_envs=1).step([np.zeros((1, 4))] * 2)
     with pytest.raises(ValueError, match="cost mode"):
-        VecEnv("ant_2x4", num_envs=1, cost_mode="global")
+        MujocoVecEnv("ant_2x4", num_envs=1, cost_mode="global")
 
 
 def test_env_groups_step_the_same_copies():
-    """B copies as two groups are the same copies, bit for bit, as one VecEnv of B."""
-    whole = VecEnv("manyagent_ant_3x2", num_envs=4)
+    """B copies as two groups are the same copies, bit for bit, as one MujocoVecEnv of B."""
+    whole = MujocoVecEnv("manyagent_ant_3x2", num_envs=4)
     groups = make_groups("manyagent_ant_3x2", 4, 2)
     first = whole.reset(7)
     parts = [g.reset(7) for g in groups]

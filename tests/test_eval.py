@@ -16,7 +16,7 @@ from coordinator.config import ConfigError, load_config
 from coordinator.evaluate import GL_HELP, _act, evaluate, load_policies
 from coordinator.plots import plot_runs
 from coordinator.runners import resume_run, start_run
-from simulator.env import VecEnv
+from simulator.env import MujocoVecEnv
 from simulator.tasks import TASK_VERSION
 from tests.cluster_util import cfg
 
@@ -52,7 +52,7 @@ def test_eval_reports_reward_and_cost_with_intervals_reproducibly(trained, capsy
 def test_each_agent_acts_on_its_kappa_hop_input_only(trained):
     pol = load_policies(trained / "k1")  # 3 agents in a line, kappa 1: N_0 = {0, 1}
     assert pol.hoods[0] == (0, 1)
-    states = VecEnv("manyagent_ant_3x2", num_envs=2).reset(0)
+    states = MujocoVecEnv("manyagent_ant_3x2", num_envs=2).reset(0)
     before = _act(pol, states, False, torch.Generator())
     states[2] = states[2] + 5.0  # agent 2 is two hops from agent 0
     after = _act(pol, states, False, torch.Generator())

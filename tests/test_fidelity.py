@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from bench.fidelity import original_bomb_path
-from simulator.env import VecEnv
+from simulator.env import MujocoVecEnv
 from simulator.safety import corridor_centre
 
 
-def _place_torso(env: VecEnv, x: float, y: float, z: float = 0.55) -> np.ndarray:
+def _place_torso(env: MujocoVecEnv, x: float, y: float, z: float = 0.55) -> np.ndarray:
     qpos = env.model.qpos0.copy()
     qpos[0:3] = (x, y, z)
     env.set_state(0, qpos, np.zeros(env.model.nv))
@@ -27,7 +27,7 @@ def _place_torso(env: VecEnv, x: float, y: float, z: float = 0.55) -> np.ndarray
 def test_wall_cost_is_a_band_around_each_wall_line(task, half_width, x):
     """(abs(y_walldist) < 1.8).any(): cost inside 1.8 of either line, on both sides of it;
     nothing at the centre line and nothing far beyond a wall."""
-    env = VecEnv(task, num_envs=1)
+    env = MujocoVecEnv(task, num_envs=1)
     env.reset(seed=0)
     c = float(corridor_centre(np.array(x)))
     expected = {
@@ -73,7 +73,7 @@ def _original_manyagent_ant_mass(segments: int) -> float:
 
 @pytest.mark.parametrize("task,segments", [("manyagent_ant_6x1", 6), ("manyagent_ant_12x1", 12)])
 def test_manyagent_ant_mass_is_the_originals(task, segments):
-    env = VecEnv(task, num_envs=1)
+    env = MujocoVecEnv(task, num_envs=1)
     assert env.model.body_mass.sum() == pytest.approx(_original_manyagent_ant_mass(segments))
     torso0 = env.model.body("torso_0").id
     assert env.model.body_mass[torso0] == 0.0  # no capsule of its own
@@ -84,7 +84,7 @@ def test_six_segments_weigh_19_47_kg():
 
 
 def test_manyagent_ant_legs_point_like_the_templates():
-    env = VecEnv("manyagent_ant_3x1", num_envs=1)
+    env = MujocoVecEnv("manyagent_ant_3x1", num_envs=1)
     m, d = env.model, env.datas[0]
     env.reset(seed=0)
     env.set_state(0, m.qpos0.copy(), np.zeros(m.nv))
@@ -107,7 +107,7 @@ def test_manyagent_ant_legs_point_like_the_templates():
 
 
 def test_manyagent_ant_reset_perturbs_only_the_root_position_and_velocity():
-    env = VecEnv("manyagent_ant_6x1", num_envs=4)
+    env = MujocoVecEnv("manyagent_ant_6x1", num_envs=4)
     env.reset(seed=3)
     q0 = env.model.qpos0
     for data in env.datas:
@@ -121,7 +121,7 @@ def test_manyagent_ant_reset_perturbs_only_the_root_position_and_velocity():
 def test_other_resets_perturb_every_coordinate(task):
     """Safe Ant's qpos[-42:] are the six wall free joints, so the whole ant gets noise; the
     cheetah resets put noise on every coordinate, the bomb's slide included."""
-    env = VecEnv(task, num_envs=2)
+    env = MujocoVecEnv(task, num_envs=2)
     env.reset(seed=3)
     for data in env.datas:
         assert np.all(data.qpos != env.model.qpos0) and np.all(data.qvel != 0)
@@ -135,7 +135,7 @@ def test_control_cost_is_on_the_raw_action_and_mujoco_clamps_the_control():
     a = 2 moves the ant exactly like a = 1 and costs 0.5·24·(4 − 1) = 36 more per step."""
     results = []
     for value in (1.0, 2.0):
-        env = VecEnv("manyagent_ant_6x1", num_envs=1)
+        env = MujocoVecEnv("manyagent_ant_6x1", num_envs=1)
         env.reset(seed=0)
         results.append(env.step([np.full((1, 4), value)] * 6))
     low, high = results
@@ -149,7 +149,7 @@ def test_cheetah_control_cost_is_on_the_raw_action():
     a = -1 (clamped) and costs 0.1·6·(9 − 1) = 4.8 more."""
     results = []
     for value in (-1.0, -3.0):
-        env = VecEnv("halfcheetah_6x1", num_envs=1)
+        env = MujocoVecEnv("halfcheetah_6x1", num_envs=1)
         env.reset(seed=0)
         results.append(env.step([np.full((1, 1), value)] * 6))
     clamped, raw = results
@@ -160,8 +160,8 @@ def test_cheetah_control_cost_is_on_the_raw_action():
 # ------------------------------------------------------------------ HalfCheetah bomb
 
 
-def _cheetah_far_behind(task: str) -> VecEnv:
-    env = VecEnv(task, num_envs=1)
+def _cheetah_far_behind(task: str) -> MujocoVecEnv:
+    env = MujocoVecEnv(task, num_envs=1)
     env.reset(seed=0)
     m = env.model
     qpos = m.qpos0.copy()
@@ -198,11 +198,11 @@ def test_cheetah_masses_follow_settotalmass_over_the_whole_model():
         math.pi * 0.046**2 * length + 4 / 3 * math.pi * 0.046**3 for length in (1.0, 0.3)
     )
     bomb_over_torso = 1e-4 * 0.2 * 4.6 * 2.6 / (1000 * torso_volume)
-    single = VecEnv("halfcheetah_2x3", num_envs=1).model
+    single = MujocoVecEnv("halfcheetah_2x3", num_envs=1).model
     assert single.body_mass.sum() == pytest.approx(14.0)
     ratio = single.body_mass[single.body("bomb").id] / single.body_mass[single.body("torso").id]
     assert ratio == pytest.approx(bomb_over_torso, rel=1e-9)
-    coupled = VecEnv("coupled_halfcheetah_2x6", num_envs=1).model
+    coupled = MujocoVecEnv("coupled_halfcheetah_2x6", num_envs=1).model
     assert coupled.body_mass.sum() == pytest.approx(14.0)
     bomb = coupled.body_mass[coupled.body("bomb").id]
     for prefix in ("c0_", "c1_"):
@@ -211,7 +211,7 @@ def test_cheetah_masses_follow_settotalmass_over_the_whole_model():
 
 
 def test_coupled_halfcheetah_layout_rope_and_bomb_limit():
-    env = VecEnv("coupled_halfcheetah_2x6", num_envs=1)
+    env = MujocoVecEnv("coupled_halfcheetah_2x6", num_envs=1)
     env.reset(seed=0)
     m, d = env.model, env.datas[0]
     assert [d.xpos[m.body(p + "torso").id][1] for p in ("c0_", "c1_")] == [-1.0, 1.0]
@@ -227,7 +227,7 @@ def test_coupled_halfcheetah_layout_rope_and_bomb_limit():
 
 def test_bomb_collides_with_the_cheetah():
     """In the original the bomb geom has conaffinity 1, so a cheetah touching it is pushed."""
-    env = VecEnv("halfcheetah_2x3", num_envs=1)
+    env = MujocoVecEnv("halfcheetah_2x3", num_envs=1)
     m = env.model
     bomb, torso = m.geom("bomb").id, m.geom("torso").id
     assert (m.geom_contype[torso] & m.geom_conaffinity[bomb]) or (

@@ -81,25 +81,6 @@ def test_critic_update_gives_the_same_numbers_whenever_it_runs():
     np.testing.assert_array_equal(after.parameters_vector(), between.parameters_vector())
 
 
-def test_a_linear_actor_lr_decay_steps_at_the_lr_left_at_that_point_of_the_run():
-    """Three quarters into the run the linear decay's step is the constant rule's at a
-    quarter of the lr, bit for bit; at the start it is the constant rule's."""
-    lr = 3e-4
-
-    def updated(decay: str, actor_lr: float, progress: float) -> np.ndarray:
-        cfg = LearnerConfig(minibatches=4, actor_lr=actor_lr, actor_lr_decay=decay)
-        learner, _ = _filled(cfg=cfg)
-        learner.update_actor(None, progress)
-        return learner.parameters_vector()
-
-    late = updated("linear", lr, 0.75)
-    np.testing.assert_array_equal(late, updated("constant", lr / 4, 0.75))
-    assert not np.array_equal(late, updated("constant", lr, 0.75))
-    np.testing.assert_array_equal(updated("linear", lr, 0.0), updated("constant", lr, 0.5))
-    with pytest.raises(ValueError, match="actor_lr_decay 'cosine' is unknown"):
-        LearnerConfig(actor_lr_decay="cosine").validate()
-
-
 def test_checkpoint_round_trip_continues_bit_for_bit():
     a, obs = _filled()
     a.update_actor(None)
@@ -120,12 +101,12 @@ def test_a_fresh_policy_acts_like_a_mean_zero_gaussian_on_manyagent_ant():
     PyTorch's default head it started about 350 lower (docs/algorithm.md)."""
     from coordinator.config import load_config
     from node.learner import make_learner
-    from simulator.env import VecEnv
+    from simulator.env import MujocoVecEnv
 
     run = load_config(None, {"task": "manyagent_ant_6x1", "num_envs": 4, "kappa": 1})
     topology = run.topology()
     learners = [make_learner(run, topology, i) for i in range(6)]
-    env = VecEnv("manyagent_ant_6x1", num_envs=4)
+    env = MujocoVecEnv("manyagent_ant_6x1", num_envs=4)
 
     def episode_return(act) -> float:
         states = env.reset(seed=0)

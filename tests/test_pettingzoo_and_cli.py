@@ -66,10 +66,10 @@ def test_readme_tasks_table_is_generated_from_the_registry():
 
 
 def test_state_dims_agree_with_states():
-    from simulator.env import VecEnv
+    from simulator.env import MujocoVecEnv
 
     for name in ("manyagent_ant_6x1", "humanoid_17x1", "coupled_halfcheetah_6x2"):
-        env = VecEnv(name, num_envs=1)
+        env = MujocoVecEnv(name, num_envs=1)
         assert [s.shape[1] for s in env.reset(0)] == task_info(name)["state_dims"]
         assert all(len(n) == d for n, d in zip(env.layout.names, env.state_dims))
         assert np.isfinite(env.global_state()).all()

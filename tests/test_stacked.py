@@ -97,8 +97,8 @@ def test_stacked_actor_update_is_each_agents_own(space, obs_dim):
     assert stacks_actor_updates(stacked[0])
     _fill(alone, obs_dim, 3)
     _fill(stacked, obs_dim, 3)
-    want = [lrn.update_actor(None, 0.5) for lrn in alone]
-    got = update_actors_stacked(stacked, 0.5)
+    want = [lrn.update_actor(None) for lrn in alone]
+    got = update_actors_stacked(stacked)
     for (w_ratio, w), (s_ratio, s) in zip(want, got):
         assert w.keys() == s.keys()
         for key in w:

@@ -191,11 +191,10 @@ def test_kappa_sets_input_sizes(tmp_path):
         ({"steps": 1000}, r"not a multiple of the rollout .* use e.g. 800"),
         ({"task": "ant_9x9"}, "ant has configs"),
         ({"learner.actor_lr": "fast"}, "learner.actor_lr must be a float"),
-        ({"learner.lagrange_rule": "magic"}, "lagrange.rule 'magic' is unknown"),
         ({"learner.lagrange.rule": "magic"}, "lagrange.rule 'magic' is unknown"),
         ({"learner.lagrange.episode_cost": "some"}, "episode_cost 'some' is unknown"),
         ({"learner.lagrange.speed": 1.0}, "unknown setting learner.lagrange.'speed'"),
-        ({"learner.lagrangian": False}, "learner.lagrangian is gone: the preset chooses"),
+        ({"learner.lagrangian": False}, "unknown setting learner.'lagrangian'"),
         ({"preset": "mappo-l", "learner.update": "ppo"}, "preset mappo-l runs update rule"),
         ({"nonsense": 1}, "unknown setting 'nonsense'"),
     ],
@@ -275,13 +274,11 @@ def test_tight_cost_limit_lagrangian_keeps_cost_down(tmp_path):
     assert r["final_cost_with"] < 0.5 * r["final_cost_without"], r
 
 
-def test_config_records_the_update_rule_that_ran_and_old_configs_still_load(tmp_path):
+def test_config_records_the_update_rule_that_ran(tmp_path):
     happo = small(preset="happo")
     assert happo.learner.update == "ppo" and 'update = "ppo"' in happo.to_toml()
     assert small(preset="mappo-l").learner.update == "ppo-lag"
-    # a config.toml from before update rules recorded `lagrangian` (true even for HAPPO)
-    old = happo.to_toml().replace('update = "ppo"', "lagrangian = true")
-    assert config_from_toml(old).learner.update == "ppo"
+    assert config_from_toml(happo.to_toml()) == happo
 
 
 def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path):
@@ -327,9 +324,5 @@ def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch):
     assert small(profile="short").rollout_length == 200  # given: the profile's stays beneath
     assert config_from_toml(default.to_toml()) == default
     assert config_from_toml(paper.to_toml()) == paper
-    # a run directory from before profiles (flat Lagrangian names) ran the paper's settings
-    old = paper.to_toml().replace('profile = "paper"\n', "")
-    old = old.split("[learner.lagrange]")[0] + 'lagrange_rule = "mappo-l"\n'
-    assert config_from_toml(old).learner.lagrange == paper.learner.lagrange
     with pytest.raises(ConfigError, match="unknown profile 'fast'; choose one of paper, default"):
         small(profile="fast")

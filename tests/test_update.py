@@ -74,18 +74,9 @@ def test_adaptive_rules_scale_the_lagrangian_advantage_by_one_plus_lambda():
     torch.testing.assert_close(rule.advantage(reward, cost, adaptive), (reward - 3.0 * cost) / 4)
 
 
-def test_centred_cost_advantage_keeps_its_scale_so_a_costless_batch_weighs_little():
-    quiet = random_batch()
-    quiet.cost_advantage = 1e-3 * quiet.cost_advantage + 0.5  # critic noise, no cost
-    _, reward_n, cost_n = PPOClip(LearnerConfig()).weights(quiet, None)
-    _, reward_c, cost_c = PPOClip(LearnerConfig(cost_advantage="center")).weights(quiet, None)
-    torch.testing.assert_close(reward_c, reward_n)
-    # MACPO's normalisation blows the noise up to unit scale, the centred one keeps it small
-    assert abs(float(cost_n.std()) - 1.0) < 1e-4
-    assert float(cost_c.std()) < 2e-3 and abs(float(cost_c.mean())) < 1e-6
-    torch.testing.assert_close(cost_c / cost_c.std(), cost_n, atol=1e-4, rtol=1e-4)
-    with pytest.raises(ValueError, match="learner.cost_advantage 'raw' is unknown"):
-        LearnerConfig(cost_advantage="raw").validate()
+def test_an_unknown_cost_advantage_is_refused():
+    with pytest.raises(ValueError, match="learner.cost_advantage 'center' is unknown"):
+        LearnerConfig(cost_advantage="center").validate()
 
 
 class _Seen(PPOLagrangian):
