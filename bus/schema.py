@@ -235,20 +235,6 @@ def columns_problem(message: dict, field: str, columns: int) -> str | None:
     return None
 
 
-# the phases of each networked rule's update, in order (its learner's ``exchange``), and
-# the key kind each phase travels on: "peer" reaches the κ-hop neighbours, "consensus"
-# the neighbours on the communication graph
-NETWORKED_PHASES = {
-    "primal-dual": (("actions", "peer"), ("scores", "peer")),
-    "safe-dec-pg": (("actions", "peer"), ("consensus", "consensus")),
-}
-
-
-def phases_on(rule: str, kind: str) -> tuple[str, ...]:
-    """The phases of ``rule``'s update that travel on keys of ``kind``."""
-    return tuple(phase for phase, on in NETWORKED_PHASES.get(rule, ()) if on == kind)
-
-
 def peer_check(samples: int, n_actions: int, last_iteration: int, phases: tuple[str, ...]):
     """The receiver's check of a neighbour's peer message: a phase of the update (one of
     ``phases``), an iteration of the run, one value per sample, actions that exist."""

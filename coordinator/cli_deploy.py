@@ -6,8 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from bus.schema import phases_on
 from coordinator.config import PRESETS, ConfigError
+from node.algorithms import RULES
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.tasks import make_task
 
@@ -88,7 +88,7 @@ def _deploy_generate(args: argparse.Namespace) -> int:
         task = make_task(place.task)
         graph = make_graph(task, place.graph)
         preset = PRESETS.get(place.config.get("preset", ""))
-        mixes = preset is not None and phases_on(preset.update, "consensus")
+        mixes = preset is not None and RULES[preset.update].phases_on("consensus")
         links = graph.neighbourhoods(1) if mixes else None
         files = generate(place, args.out, graph.neighbourhoods(place.kappa), links)
     except DeployError as err:

@@ -7,7 +7,8 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from bus.schema import phases_on, size_limits
+from bus.schema import size_limits
+from node.algorithms import RULES
 from node.config import LEARNER_TABLES, LearnerConfig, consensus_length
 from simulator.catalog import Topology, make_topology
 from simulator.graph import GRAPH_KINDS, make_graph
@@ -29,7 +30,7 @@ class ConfigError(ValueError):
 class Preset:
     """A named baseline: how agents update (``scheme``: sequential, passing the factor M
     along the token; simultaneous; or networked, simultaneous with values exchanged between
-    κ-hop neighbours), the actor-update rule (``update``, a name in node/rules.py), κ (None:
+    κ-hop neighbours), the actor-update rule (``update``, a name in node/algorithms.py), κ (None:
     the user's κ; "diameter": the graph diameter, i.e. a global view), and the settings it
     runs with: over the profile's, beneath the task's, the config file and --set (the
     reference's, where the profile's were tuned for another algorithm)."""
@@ -268,7 +269,7 @@ class RunConfig:
 
     def consensus_length(self, topology: Topology) -> int:
         """Values in one consensus message of this run (0: its preset sends none)."""
-        if not phases_on(self.preset_spec.update, "consensus"):
+        if not RULES[self.preset_spec.update].phases_on("consensus"):
             return 0
         counts = [getattr(space, "n", 0) for space in topology.action_spaces]
         return consensus_length(counts, [topology.input_dim(j) for j in range(len(counts))])

@@ -19,8 +19,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from bus.keys import ProcessId
-from bus.schema import phases_on
 from coordinator.rundir import TRAFFIC_FILE, load_run_config
+from node.algorithms import RULES
 
 
 def traffic_report(run_dir: str | Path) -> dict:
@@ -48,9 +48,9 @@ def traffic_report(run_dir: str | Path) -> dict:
             totals[key][0] += int(r["messages"])
             totals[key][1] += int(r["bytes"])
             totals[key][2] += int(r.get("array_bytes") or 0)
-    rule = cfg.preset_spec.update
-    peer_phases = len(phases_on(rule, "peer")) * iterations
-    mixing_phases = len(phases_on(rule, "consensus")) * iterations
+    rule = RULES[cfg.preset_spec.update]
+    peer_phases = len(rule.phases_on("peer")) * iterations
+    mixing_phases = len(rule.phases_on("consensus")) * iterations
     links = cfg.consensus_links(topology) or [()] * task.n_agents
     agents = []
     for i in range(task.n_agents):

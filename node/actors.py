@@ -11,7 +11,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from node.config import LINEAR_POLICY_RULES, LearnerConfig
+from node.algorithms import RULES
+from node.config import LearnerConfig
 from node.fisher import PlanJacobian
 from simulator.interface import ActionSpace, Box, Discrete
 
@@ -160,7 +161,7 @@ class CategoricalActor(nn.Module):
 
     def __init__(self, inp: int, n: int, cfg: LearnerConfig):
         super().__init__()
-        if cfg.update in LINEAR_POLICY_RULES:
+        if RULES[cfg.update].linear_policy:
             self.logits = nn.Linear(inp, n)
         else:
             self.logits = mlp(inp, cfg.hidden, n, head_gain=0.01)

@@ -5,14 +5,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from node.algorithms import RULES
 from node.lagrange import LAGRANGE_RULES
 
 EPISODE_COSTS = ("episodes", "rate", "window")
 COST_ADVANTAGES = ("normalize", "running")
-# the actor-update rules of node/update.py (UPDATE_RULES there), by name
-UPDATE_RULE_NAMES = ("ppo", "ppo-lag", "hatrpo", "macpo", "primal-dual", "safe-dec-pg")
-# rules whose policy is linear in its input (a softmax over a linear map), not an MLP
-LINEAR_POLICY_RULES = ("safe-dec-pg",)
 # the learner's nested tables, [learner.NAME] in a config file
 LEARNER_TABLES = ("lagrange", "trust_region", "cpo", "primal_dual", "dec_pg")
 
@@ -222,7 +219,7 @@ class LearnerConfig:
             raise ValueError("learner.gamma and learner.gae_lambda must lie in [0, 1]")
         for name, options in (
             ("cost_advantage", COST_ADVANTAGES),
-            ("update", UPDATE_RULE_NAMES),
+            ("update", tuple(RULES)),
         ):
             if getattr(self, name) not in options:
                 raise ValueError(

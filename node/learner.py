@@ -16,10 +16,10 @@ from torch import nn
 
 from node import optim
 from node.actors import inference_plan, make_actor, mlp, run_plan
+from node.algorithms import RULES, make_update_rule
 from node.config import LearnerConfig
 from node.gae import RunningNorm, gae
 from node.lagrange import make_lagrangian
-from node.rules import make_update_rule
 from node.update import Batch
 from simulator.interface import ActionSpace, Box, Discrete
 
@@ -112,18 +112,10 @@ def make_learner(run, topology, agent: int) -> Learner:
     The networked presets' learners also know their κ-hop neighbours (and safe-dec-pg's
     the communication graph)."""
     learner_cfg = run.learner_config()
-    extra = {}
-    cls: type[Learner] = Learner
-    if learner_cfg.update == "primal-dual":
-        from node.primal_dual import PrimalDualLearner  # it builds on this module
-
-        cls, extra = PrimalDualLearner, {"neighbours": topology.neighbourhoods[agent]}
-    elif learner_cfg.update == "safe-dec-pg":
-        from node.dec_pg import SafeDecPGLearner
-
-        cls = SafeDecPGLearner
-        extra = {"neighbours": topology.neighbourhoods[agent], "links": topology.links}
-    return cls(
+    spec = RULES[learner_cfg.update]
+    inputs = {"neighbours": lambda: topology.neighbourhoods[agent], "links": lambda: topology.links}
+    extra = {name: inputs[name]() for name in spec.learner_inputs}
+    return spec.learner_class()(
         agent,
         topology.input_dim(agent),
         topology.action_spaces[agent],

@@ -24,16 +24,15 @@ import torch
 from bus.control import START, IterationStore, Position, Stall, rewind_from, run_role
 from bus.keys import COORDINATOR, SIMULATOR
 from bus.schema import (
-    NETWORKED_PHASES,
     columns_problem,
     consensus_check,
     group_problem,
     peer_check,
-    phases_on,
     token_check,
 )
 from bus.session import Bus
 from bus.traffic import CpuSplit, cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
+from node.algorithms import RULES
 from node.host import HostStacks, host_stacks
 from node.learner import Learner, make_learner
 from node.stacked import stacks_acting, stacks_actor_updates, stacks_critics
@@ -64,11 +63,11 @@ def run_node(
     check = token_check(agent, len(state_dims), cfg.steps_per_iteration)
     bus.guard.expect(bus.keys.token(agent), check)
     bus.subscribe(bus.keys.token(agent))
-    rule = cfg.preset_spec.update
-    if phases_on(rule, "peer"):  # the κ-hop neighbours' values
+    peer_phases = RULES[cfg.preset_spec.update].phases_on("peer")
+    if peer_phases:  # the κ-hop neighbours' values
         space = topology.action_spaces[agent]
         samples, n_actions = cfg.steps_per_iteration, getattr(space, "n", 0)
-        vet = peer_check(samples, n_actions, cfg.iterations, phases_on(rule, "peer"))
+        vet = peer_check(samples, n_actions, cfg.iterations, peer_phases)
         for j in hood:
             if j != agent:
                 bus.guard.expect(bus.keys.peer(j), vet)
@@ -231,7 +230,7 @@ class _Node:
         take them (κ-hop or graph neighbours), theirs back (the learner's ``exchange``)."""
         learner = self.learner
         update = learner.exchange(self.cfg.progress(iteration))
-        on = dict(NETWORKED_PHASES[self.cfg.preset_spec.update])
+        on = dict(RULES[self.cfg.preset_spec.update].phases)
         phase, data = next(update)
         while True:
             sources = learner.sources(phase)

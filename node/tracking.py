@@ -22,8 +22,6 @@ class GradientTracking:
     """Decentralised gradient ascent with gradient tracking on θ, projected perturbed
     gradient descent on λ (the template of Safe Dec-PG; docs/algorithm.md)."""
 
-    name = "safe-dec-pg"
-
     def __init__(self, cfg: LearnerConfig):
         self.cfg = cfg
 

@@ -76,8 +76,6 @@ class HATRPO(PPOClip):
     """HATRPO's step on the reward advantage; a Lagrangian variant overrides ``advantage``
     and the λ hooks as PPO-Lagrangian does."""
 
-    name = "hatrpo"
-
     def surrogate(self, actor, batch: Batch, m: torch.Tensor, adv: torch.Tensor) -> torch.Tensor:
         ratio = torch.exp(actor.log_prob(batch.obs, batch.actions) - batch.logp)
         return (m * ratio * adv).mean()
@@ -210,8 +208,6 @@ class MACPO(HATRPO):
     CPO step on the reward and cost surrogates E[M · r · Â] and E[M · r · Â_c], then a line
     search that keeps the KL bound, improves the reward surrogate where the constraint is
     not violated, and lets the cost surrogate grow by no more than max(−c, 0)."""
-
-    name = "macpo"
 
     def update(
         self,

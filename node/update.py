@@ -1,8 +1,7 @@
 """Actor-update rules: how one agent turns its batch and the sequential factor M into a new
 policy. PPO-clip is the base; a variant overrides the hooks it changes (the way OmniSafe's
 ``PPOLag(PPO)`` does). A new rule is a class here or in its own module (the trust-region
-ones: node/trust_region.py) and one line in node/rules.py's ``UPDATE_RULES``; its name
-goes in ``node.config.UPDATE_RULE_NAMES``.
+ones: node/trust_region.py) and one ``RuleSpec`` in node/algorithms.py's ``RULES``.
 """
 
 from __future__ import annotations
@@ -82,8 +81,6 @@ class PPOClip:
     """PPO-clip on the reward advantage: maximise E[M · min(r A, clip(r, 1±ε) A)] plus the
     entropy bonus, epochs of minibatches."""
 
-    name = "ppo"
-
     def __init__(self, cfg: LearnerConfig):
         self.cfg = cfg
 
@@ -162,8 +159,6 @@ class PPOLagrangian(PPOClip):
     OmniSafe's PPOLag does), so that the actor weighs the cost of the rollout it learns
     from."""
 
-    name = "ppo-lag"
-
     def advantage(
         self, reward: torch.Tensor, cost: torch.Tensor, lagrange: Lagrangian
     ) -> torch.Tensor:
@@ -184,8 +179,6 @@ class ScorePolicyGradient:
     """The primal-dual actor-critic's step (node/primal_dual.py): one plain policy-gradient
     step on −mean(score · log π(a | s)), the score per sample given (no ratio, no clip, no
     baseline, as the reference's)."""
-
-    name = "primal-dual"
 
     def __init__(self, cfg: LearnerConfig):
         self.cfg = cfg

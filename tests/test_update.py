@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from coordinator.config import PRESETS
 from node.actors import GaussianActor
-from node.config import UPDATE_RULE_NAMES, LearnerConfig
+from node.algorithms import LEARNER_INPUTS, PHASE_KINDS, RULES, make_update_rule
+from node.config import LearnerConfig
 from node.lagrange import Lagrangian, MappoLLambda, PidLambda
-from node.rules import UPDATE_RULES, make_update_rule
 from node.trust_region import HATRPO
 from node.update import PPOClip, PPOLagrangian, ScorePolicyGradient
 from tests.batches import ACT, OBS, N, random_batch
@@ -24,9 +25,15 @@ def _run(rule, lagrange: Lagrangian, factor=None) -> tuple[np.ndarray, dict, lis
     return ratio, stats, [p.detach().clone() for p in actor.parameters()]
 
 
-def test_registry_names_every_rule_once():
+def test_registry_names_every_rule_once_and_every_preset_runs_a_rule_of_its_scheme():
     names = ("ppo", "ppo-lag", "hatrpo", "macpo", "primal-dual", "safe-dec-pg")
-    assert tuple(UPDATE_RULES) == UPDATE_RULE_NAMES == names
+    assert tuple(RULES) == names
+    for spec in RULES.values():  # every class a spec names exists
+        assert spec.update_class() and spec.learner_class()
+        assert all(kind in PHASE_KINDS for _, kind in spec.phases)
+        assert set(spec.learner_inputs) <= set(LEARNER_INPUTS)
+    for name, preset in PRESETS.items():
+        assert preset.networked == RULES[preset.update].networked, name
     assert isinstance(make_update_rule(LearnerConfig(update="primal-dual")), ScorePolicyGradient)
     assert isinstance(make_update_rule(LearnerConfig(update="hatrpo")), HATRPO)
     assert isinstance(make_update_rule(LearnerConfig(update="ppo-lag")), PPOLagrangian)
