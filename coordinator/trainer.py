@@ -25,7 +25,8 @@ from node.stacked import (
 )
 from node.update import compound_factor
 from simulator.diagnostics import CostAlongX
-from simulator.env import group_slices, make_groups
+from simulator.env import make_groups
+from simulator.interface import group_slices
 
 
 def agent_groups(n: int, per: int) -> list[list[int]]:

@@ -37,7 +37,7 @@ from node.host import HostStacks, host_stacks
 from node.learner import Learner, make_learner
 from node.stacked import stacks_acting, stacks_actor_updates, stacks_critics
 from node.update import compound_factor
-from simulator.env import group_slices
+from simulator.interface import group_slices
 
 
 def run_node(

@@ -23,6 +23,7 @@ from simulator.interface import (
     CopyEpisodes,
     MultiAgentVecEnv,
     StepResult,
+    group_slices,
 )
 from simulator.models import compile_model
 from simulator.pettingzoo_task import PettingZooSpec, PettingZooVecEnv
@@ -35,7 +36,6 @@ __all__ = [
     "COST_MODES",
     "ActionError",
     "MujocoVecEnv",
-    "group_slices",
     "make_env",
     "make_groups",
 ]
@@ -352,16 +352,6 @@ def bomb_drive(time_s: np.ndarray) -> np.ndarray:
     """The hidden motor's control of the HalfCheetah bomb at simulation time ``time_s``
     (seconds, read before the step and held over its substeps, as in the original)."""
     return 0.02 * np.sin(time_s / 3) ** 2 - 0.004
-
-
-def group_slices(num_envs: int, groups: int) -> list[slice]:
-    """Split B copies into ``groups`` contiguous groups (sizes differ by at most one)."""
-    if not 1 <= groups <= num_envs:
-        raise ValueError(
-            f"env groups must lie in 1..{num_envs} (the number of copies), got {groups}"
-        )
-    bounds = np.cumsum([0] + [len(a) for a in np.array_split(np.arange(num_envs), groups)])
-    return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def make_env(

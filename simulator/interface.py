@@ -230,3 +230,13 @@ class MultiAgentVecEnv(Protocol):
         """Everything needed to continue bit for bit."""
 
     def load_state(self, state: dict) -> None: ...
+
+
+def group_slices(num_envs: int, groups: int) -> list[slice]:
+    """Split B copies into ``groups`` contiguous groups (sizes differ by at most one)."""
+    if not 1 <= groups <= num_envs:
+        raise ValueError(
+            f"env groups must lie in 1..{num_envs} (the number of copies), got {groups}"
+        )
+    bounds = np.cumsum([0] + [len(a) for a in np.array_split(np.arange(num_envs), groups)])
+    return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]

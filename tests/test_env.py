@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from simulator.env import ActionError, MujocoVecEnv, group_slices, make_groups
+from simulator.env import ActionError, MujocoVecEnv, make_groups
+from simulator.interface import group_slices
 
 
 def _rollout(name, seed, steps=300, b=3):

@@ -276,3 +276,19 @@ def test_gradient_clip_is_torchs_bit_for_bit(max_norm):
     optim.clip_grad_norm(nets[1].parameters(), max_norm)
     for a, b in zip(nets[0].parameters(), nets[1].parameters()):
         assert torch.equal(a.grad, b.grad)
+
+
+def test_a_node_process_and_the_configs_load_without_mujoco_or_the_coordinator():
+    """The learning side reads the env's interface only: node.process and node.algorithms
+    import no MuJoCo (a learner machine need not have it), and the rule registry no torch."""
+    script = """
+import sys
+import node.algorithms, node.config
+print(sorted(m for m in ("torch", "mujoco") if m in sys.modules))
+import node.process
+print(sorted(m for m in ("mujoco", "simulator.env", "coordinator") if m in sys.modules))
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip().splitlines() == ["[]", "[]"]
