@@ -45,8 +45,9 @@ import numpy as np
 
 from bench.seeds import EVAL_EPISODES, FINAL_FRACTION, final, seed_row, setting_summary
 from coordinator.cluster import free_endpoint
-from coordinator.config import PRESETS, load_config
+from coordinator.config import load_config
 from coordinator.plots import plot_runs
+from coordinator.presets import PRESETS
 from coordinator.rundir import RunDir, episode_mean, load_run_config
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import TRAFFIC_FILE, traffic_report

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.physics import machine
-from coordinator.config import PRESETS
+from coordinator.presets import PRESETS
 from coordinator.rundir import RunDir
 
 PHASES = ("rollout_s", "actor_update_s", "critic_update_s", "wall_time_s")

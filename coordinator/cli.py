@@ -14,7 +14,8 @@ from rich.markup import escape
 from rich.table import Table
 
 from coordinator.cli_deploy import add_deploy_commands
-from coordinator.config import PRESETS, PROFILES, ConfigError, load_config
+from coordinator.config import ConfigError, load_config
+from coordinator.presets import PRESETS, PROFILES
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.tasks import TASK_VERSION, TaskError, make_task
 

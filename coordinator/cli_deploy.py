@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from coordinator.config import PRESETS, ConfigError
+from coordinator.config import ConfigError
+from coordinator.presets import PRESETS
 from node.algorithms import RULES
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.tasks import make_task

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from coordinator.config import PROFILES, ConfigError, config_from_toml, load_config
+from coordinator.config import ConfigError, config_from_toml, load_config
+from coordinator.presets import PROFILES
 from coordinator.rundir import TIMING_COLUMNS, RunDir
 from coordinator.runners import resume_run, start_run
 

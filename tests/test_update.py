@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from coordinator.config import PRESETS
+from coordinator.presets import PRESETS
 from node.actors import GaussianActor
 from node.algorithms import LEARNER_INPUTS, PHASE_KINDS, RULES, make_update_rule
 from node.config import LearnerConfig

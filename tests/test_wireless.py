@@ -7,7 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from coordinator.config import PRESETS, ConfigError, load_config
+from coordinator.config import ConfigError, load_config
+from coordinator.presets import PRESETS
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from simulator.env import ActionError, make_env, make_groups
