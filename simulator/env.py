@@ -26,7 +26,8 @@ from simulator.interface import (
     group_slices,
 )
 from simulator.models import compile_model
-from simulator.pettingzoo_task import PettingZooSpec, PettingZooVecEnv
+from simulator.pettingzoo_task import PettingZooSpec
+from simulator.pettingzoo_vecenv import PettingZooVecEnv
 from simulator.readout import BODY_FEATURES, Reader, Snapshot
 from simulator.saute import SauteEnv, SauteSpec
 from simulator.tasks import AnyTask, TaskSpec, make_task
