@@ -4,7 +4,6 @@ gathers metrics and traffic. Same base loop as the in-process runner."""
 
 from __future__ import annotations
 
-import copy
 import sys
 import threading
 import time
@@ -19,6 +18,7 @@ from coordinator.cluster import LocalCluster
 from coordinator.config import RunConfig
 from coordinator.ledger import COLUMNS as TRAFFIC_COLUMNS
 from coordinator.ledger import TrafficLedger
+from coordinator.resources import ResourceTally
 from coordinator.rundir import RESOURCES_FILE, SUBSCRIPTIONS_FILE, RunDir
 from coordinator.trainer import BaseRunner, cost_geography, episode_stats, train_stats
 from deploy import netns, security
@@ -69,9 +69,7 @@ class ZenohRunner(BaseRunner):
             keyring=keyring or Keyring.plain(COORDINATOR, self.run_key),
         )
         self._closed = False
-        # the CPU counters at the first iteration this coordinator completed: what a
-        # benchmark subtracts to leave out the processes' start-up (imports, sessions)
-        self._cpu_at_first: dict | None = None
+        self.resources = ResourceTally()
         self.bus.guard.limits = cfg.message_limits(self.keys, self.topology)
         self.bus.serve(self.keys.ctl("config"), lambda: cfg.to_toml().encode())
         if self.run_key is not None:  # plain: whoever reaches the router may ask (docs)
@@ -321,11 +319,7 @@ class ZenohRunner(BaseRunner):
         )
         self.ledger.begin()
         self.ledger.record(SIMULATOR, report["traffic"])
-        self._peak_rss = {SIMULATOR: report.get("peak_rss_mb")}
-        self._cpu = {SIMULATOR: report.get("cpu_s")}
-        self._cpu_zenoh = {SIMULATOR: report.get("cpu_zenoh_s")}
-        self._refused = {SIMULATOR: report.get("refused", {})}
-        self._cpu_split: dict[str, dict] = {}
+        self.resources.begin(report)
         parts = [CostAlongX.from_message(m) for m in report.get("diagnostics", [])]
         return {
             **episode_stats(report["returns"], report["costs"]),
@@ -357,37 +351,16 @@ class ZenohRunner(BaseRunner):
             per_agent[i] = report["stats"]
             self.node_zids[i] = report["zid"]
             self.ledger.record(node.name, report["traffic"])
-            # memory and CPU are the hosting process's (several agents may share one):
-            # its counters grow, so the latest of its agents' reports holds them
-            host = self.host_of(node)
-            for seen, field in (
-                (self._peak_rss, "peak_rss_mb"),
-                (self._cpu, "cpu_s"),
-                (self._cpu_zenoh, "cpu_zenoh_s"),
-            ):
-                seen[host] = max(seen.get(host) or 0.0, report.get(field) or 0.0)
-            self._refused[node.name] = report.get("refused", {})
-            # per agent, not per host: each agent's loop is a thread of its own
-            self._cpu_split[node.name] = report.get("cpu_split_s", {})
+            self.resources.record_node(node.name, self.host_of(node), report)
         self.ledger.record(COORDINATOR, self.bus.traffic.snapshot())
-        self._peak_rss[COORDINATOR] = peak_rss_mb()
-        self._cpu[COORDINATOR] = cpu_seconds()
-        self._cpu_zenoh[COORDINATOR] = zenoh_cpu_seconds()
-        self._refused[COORDINATOR] = dict(self.bus.guard.refused)
-        self.run_dir.append_traffic(TRAFFIC_COLUMNS, self.ledger.close_iteration(k))
-        resources = {
-            "peak_rss_mb": self._peak_rss,
-            "cpu_s": self._cpu,
-            "cpu_zenoh_s": self._cpu_zenoh,
-            "cpu_split_s": self._cpu_split,
-            "refused": self._refused,
+        own = {
+            "peak_rss_mb": peak_rss_mb(),
+            "cpu_s": cpu_seconds(),
+            "cpu_zenoh_s": zenoh_cpu_seconds(),
         }
-        if self._cpu_at_first is None:
-            self._cpu_at_first = {"iteration": k} | copy.deepcopy(
-                {key: resources[key] for key in ("cpu_s", "cpu_zenoh_s", "cpu_split_s")}
-            )
-        resources["at_first_iteration"] = self._cpu_at_first
-        self.run_dir.write_json(RESOURCES_FILE, {"iteration": k, **resources})
+        self.resources.record_process(COORDINATOR, own, dict(self.bus.guard.refused))
+        self.run_dir.append_traffic(TRAFFIC_COLUMNS, self.ledger.close_iteration(k))
+        self.run_dir.write_json(RESOURCES_FILE, self.resources.close_iteration(k))
         if k == 1:
             self._write_subscriptions()
         return train_stats(order, per_agent)

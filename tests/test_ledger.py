@@ -1,7 +1,9 @@
-"""The traffic ledger: cumulative counters over a run whose processes restart."""
+"""The traffic ledger (cumulative counters over a run whose processes restart) and the
+resource tally."""
 
 from bus.keys import ProcessId
 from coordinator.ledger import COLUMNS, TrafficLedger
+from coordinator.resources import ResourceTally
 
 
 def _rows(ledger: TrafficLedger, iteration: int) -> dict:
@@ -56,3 +58,28 @@ def test_process_ids_have_one_type_for_three_spellings():
     assert ProcessId.from_token("node", "3") == node and ProcessId.from_reporter("sim") == sim
     assert ProcessId.from_token("node", "x") is None and ProcessId.from_token("who", "1") is None
     assert [p.name for p in ProcessId.everyone(2)] == ["sim", "node_0", "node_1"]
+
+
+def test_the_resource_tally_takes_a_hosts_largest_counters_and_keeps_the_first_iteration():
+    """Two agents of one host report its growing counters: the tally keeps the larger; the
+    CPU split and refusals stay per agent; the first iteration's CPU is kept as it was."""
+    tally = ResourceTally()
+    for k, cpu in ((1, 10.0), (2, 30.0)):
+        tally.begin({"peak_rss_mb": 100.0, "cpu_s": 1.0 * k, "cpu_zenoh_s": 0.1, "refused": {}})
+        for agent, extra in ((0, 0.0), (1, 2.0)):
+            report = {"peak_rss_mb": 200.0 + extra, "cpu_s": cpu + extra, "cpu_zenoh_s": 0.5}
+            report |= {"cpu_split_s": {"critics": cpu / 2 + agent}, "refused": {"stale": agent}}
+            tally.record_node(f"node_{agent}", "host_0", report)
+        tally.record_process(
+            "coordinator", {"peak_rss_mb": 50.0, "cpu_s": 3.0, "cpu_zenoh_s": 0.2}, {"replay": 1}
+        )
+        out = tally.close_iteration(k)
+    assert out["iteration"] == 2 and out["cpu_s"]["host_0"] == 32.0
+    assert out["peak_rss_mb"] == {"sim": 100.0, "host_0": 202.0, "coordinator": 50.0}
+    assert out["cpu_split_s"] == {"node_0": {"critics": 15.0}, "node_1": {"critics": 16.0}}
+    assert out["refused"]["node_1"] == {"stale": 1} and out["refused"]["coordinator"] == {
+        "replay": 1
+    }
+    first = out["at_first_iteration"]
+    assert first["iteration"] == 1 and first["cpu_s"]["host_0"] == 12.0
+    assert first["cpu_split_s"]["node_0"] == {"critics": 5.0}
