@@ -106,11 +106,10 @@ PRESETS: dict[str, Preset] = {
 # MAPPO-L (the defaults: 16 x 1000-step rollouts, actor lr 9e-5, 40 minibatches, σ₀ 0.366,
 # λ moving by α_λ = 1e-7, so that the cost acts as a fixed penalty). "default" is what the
 # sweep of docs/ablations.md chose: a smaller σ₀ (std_y_coef 0.3: 0.22), a larger actor lr
-# with minibatches of 1000 samples, and a Lagrangian that enforces the limit. Its rollouts
-# were 250 steps until the 2e6-step runs showed 1000 (the paper's, one episode) holding
-# the limit where 250 did not; λ's step is 4× larger, per 4× longer iteration. Since
-# 2026-12-17 λ is an integral of the clipped error that falls at a quarter of the rate it
-# rises: over four seeds it ended MAPPO-L on 6x1 at a mean cost of 20 where Adam's ended at 29.
+# with minibatches of 1000 samples, 1000-step rollouts (the paper's, one episode: 250 did not
+# hold the limit over 2e6 steps), and a Lagrangian that enforces the limit: λ an integral of
+# the clipped error that falls at a quarter of the rate it rises (docs/ablations.md, rows 2
+# and 10).
 PROFILES: dict[str, dict] = {
     "paper": {},
     "default": {

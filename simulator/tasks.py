@@ -20,7 +20,7 @@ from simulator.wireless import WirelessSpec, wireless_task
 
 EPISODE_LENGTH = 1000
 # What the tasks' physics, rewards and costs are; a run records the version it was made with.
-# 1: before 2026-12-15 (wall cost past the walls, our own ManyAgent Ant body, every
+# 1: the first rebuild (wall cost past the walls, our own ManyAgent Ant body, every
 #    coordinate perturbed at reset, clipped control cost, a step-count bomb drive);
 # 2: the original Safe MAMuJoCo code point by point (docs/tasks.md);
 # 3: the velocity tasks as Safety-Gymnasium's: Ant without a contact cost or an upside-down
