@@ -114,7 +114,7 @@ def _describe(space: ActionSpace) -> str:
 
 
 def tasks_markdown() -> str:
-    """The README's tasks table, generated from the registry."""
+    """docs/tasks.md's table of the tasks, generated from the registry."""
     rows = [
         "| task | agents | state dim per agent | action per agent | dt | diameter | cost |",
         "|---|---|---|---|---|---|---|",

@@ -1,4 +1,4 @@
-"""The PettingZoo view, `safehop tasks`, and the README's tasks table."""
+"""The PettingZoo view, `safehop tasks`, and docs/tasks.md's table of the tasks."""
 
 import json
 import pathlib
@@ -60,9 +60,9 @@ def test_cli_unknown_task_is_an_error():
     assert out.returncode == 2 and "known tasks" in out.stderr
 
 
-def test_readme_tasks_table_is_generated_from_the_registry():
-    readme = (ROOT / "README.md").read_text()
-    assert tasks_markdown() in readme, "regenerate with: python -m simulator.catalog"
+def test_the_tasks_table_is_generated_from_the_registry():
+    page = (ROOT / "docs" / "tasks.md").read_text()
+    assert tasks_markdown() in page, "regenerate with: python -m simulator.catalog"
 
 
 def test_state_dims_agree_with_states():
