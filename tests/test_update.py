@@ -1,17 +1,23 @@
 """The actor-update seam: a rule is PPO-clip plus the hooks it overrides."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
 
 from coordinator.presets import PRESETS
+from coordinator.rundir import RunDir
+from coordinator.runners import start_run
 from node.actors import GaussianActor
 from node.algorithms import LEARNER_INPUTS, PHASE_KINDS, RULES, make_update_rule
 from node.config import LearnerConfig
 from node.lagrange import Lagrangian, MappoLLambda, PidLambda
 from node.trust_region import HATRPO
 from node.update import PPOClip, PPOLagrangian, ScorePolicyGradient
+from tests import toy_rule
 from tests.batches import ACT, OBS, N, random_batch
+from tests.cluster_util import ROOT, cfg, deterministic
 
 
 def _run(rule, lagrange: Lagrangian, factor=None) -> tuple[np.ndarray, dict, list]:
@@ -136,3 +142,27 @@ def test_a_running_cost_scale_keeps_a_surge_in_its_units():
     torch.testing.assert_close(c_calm.std(unbiased=False), torch.tensor(1.0), rtol=1e-4, atol=0)
     normal = PPOClip(LearnerConfig())
     torch.testing.assert_close(normal.weights(surge, None)[2], normal.weights(calm, None)[2])
+
+
+@pytest.mark.cluster
+def test_a_new_rule_is_one_module_and_one_registry_line_on_both_transports(tmp_path, monkeypatch):
+    """tests/toy_rule.py's rule, registered by one RuleSpec (and a preset that names it) in
+    this process and, through a sitecustomize on PYTHONPATH, in every process the cluster
+    starts: it trains on both transports with the same numbers, and they are its own."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(toy_rule.REGISTER)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(site), str(ROOT)]))
+    exec(toy_rule.REGISTER, {})
+    try:
+        runs = {}
+        for transport in ("zenoh", "inproc"):
+            start_run(cfg(transport, preset="sign-happo"), tmp_path / transport).run(progress=False)
+            runs[transport] = deterministic(RunDir(tmp_path / transport).read_metrics())
+        start_run(cfg("inproc", preset="happo"), tmp_path / "happo").run(progress=False)
+        happo = deterministic(RunDir(tmp_path / "happo").read_metrics())
+    finally:
+        RULES.pop("sign-ppo")
+        PRESETS.pop("sign-happo")
+    assert runs["zenoh"] == runs["inproc"]
+    assert runs["inproc"] != happo
