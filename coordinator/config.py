@@ -176,7 +176,7 @@ class RunConfig:
         choose("order", self.order, ORDERS)
         choose("transport", self.transport, TRANSPORTS)
         task = make_task(self.task)  # raises TaskError listing the known tasks
-        if self.reward_mode != "team" and not getattr(task, "local_rewards", False):
+        if self.reward_mode != "team" and not task.local_rewards:
             raise ConfigError(
                 f"reward_mode {self.reward_mode} needs each agent's own reward, and {self.task} "
                 "has only a team reward; use reward_mode team (or a wireless task)"
@@ -229,7 +229,7 @@ class RunConfig:
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.preset_spec.networked and not all(
-            isinstance(space, Discrete) for space in getattr(task, "action_spaces", [None])
+            isinstance(space, Discrete) for space in self.topology().action_spaces
         ):
             raise ConfigError(
                 f"preset {self.preset} learns a Q-value per action and needs discrete "
@@ -357,7 +357,7 @@ def _layer_table(table: dict, settings: dict) -> None:
 def _task_settings(name: str) -> dict:
     """The settings a task declares for its runs (the wireless tasks: γ, cost mode, limit)."""
     try:
-        return getattr(make_task(name), "settings", {})
+        return make_task(name).settings
     except TaskError:
         return {}  # validate() names the unknown task and lists the known ones
 

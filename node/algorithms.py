@@ -8,9 +8,9 @@ loading torch, so a spec names its classes by import path and they load on first
 
 from __future__ import annotations
 
-import importlib
+import pkgutil
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from node.config import LearnerConfig
@@ -47,15 +47,10 @@ class RuleSpec:
         return tuple(phase for phase, on in self.phases if on == kind)
 
     def update_class(self) -> type:
-        return _load(self.update)
+        return pkgutil.resolve_name(self.update)
 
     def learner_class(self) -> type:
-        return _load(self.learner)
-
-
-def _load(path: str) -> Any:
-    module, name = path.split(":")
-    return getattr(importlib.import_module(module), name)
+        return pkgutil.resolve_name(self.learner)
 
 
 RULES: dict[str, RuleSpec] = {

@@ -8,6 +8,7 @@ exactly what a κ ≥ diameter learner sees.
 
 from __future__ import annotations
 
+import pkgutil
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -26,12 +27,9 @@ from simulator.interface import (
     group_slices,
 )
 from simulator.models import compile_model
-from simulator.pettingzoo_task import PettingZooSpec
-from simulator.pettingzoo_vecenv import PettingZooVecEnv
 from simulator.readout import BODY_FEATURES, Reader, Snapshot
 from simulator.saute import SauteEnv, SauteSpec
 from simulator.tasks import AnyTask, TaskSpec, make_task
-from simulator.wireless import WirelessSpec, WirelessVecEnv
 
 __all__ = [
     "COST_MODES",
@@ -366,8 +364,7 @@ def make_env(
     """The environment of a task, MuJoCo or not (simulator.interface), with the Saute
     budget in its states and rewards where ``saute`` is given (simulator/saute.py)."""
     task = make_task(task) if isinstance(task, str) else task
-    kinds = {WirelessSpec: WirelessVecEnv, PettingZooSpec: PettingZooVecEnv}
-    kind = kinds.get(type(task), MujocoVecEnv)
+    kind = pkgutil.resolve_name(task.env_class)  # each spec names its environment
     env = kind(task, num_envs, cost_mode, episode_length, first_copy)
     return env if saute is None else SauteEnv(env, saute)
 

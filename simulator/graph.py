@@ -16,9 +16,7 @@ import mujoco
 import numpy as np
 
 from simulator.models import compile_model
-from simulator.pettingzoo_task import PettingZooSpec
 from simulator.tasks import AnyTask, TaskSpec
-from simulator.wireless import WirelessSpec
 
 GRAPH_KINDS = ("body", "chain", "full")
 
@@ -156,9 +154,7 @@ def make_graph(task: AnyTask, kind: str = "body") -> AgentGraph:
     an access point on a wireless grid, or a PettingZoo task's ``graph``), or a ``chain`` or
     ``full`` graph."""
     if kind == "body":
-        if isinstance(task, WirelessSpec | PettingZooSpec):
-            return AgentGraph(task.adjacency())
-        return body_graph(task)
+        return AgentGraph(task.adjacency())
     if kind == "chain":
         return chain_graph(task.n_agents)
     if kind == "full":

@@ -29,7 +29,7 @@ import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cache
-from typing import Any
+from typing import Any, ClassVar
 from urllib.parse import parse_qsl
 
 import numpy as np
@@ -72,6 +72,8 @@ class EnvTermination:
 @dataclass(frozen=True)
 class PettingZooSpec:
     """A user's PettingZoo env as a task: how to build it, and what one built copy showed."""
+
+    env_class: ClassVar[str] = "simulator.pettingzoo_vecenv:PettingZooVecEnv"
 
     name: str
     module: str

@@ -10,6 +10,7 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
+from typing import ClassVar
 
 from simulator import humanoid, models
 from simulator.pettingzoo_task import PettingZooSpec, PettingZooTaskError, is_pettingzoo_task
@@ -56,6 +57,8 @@ class RewardSpec:
 
 @dataclass(frozen=True)
 class TaskSpec:
+    env_class: ClassVar[str] = "simulator.env:MujocoVecEnv"  # its environment, by path
+
     name: str
     family: str
     config: str
@@ -85,6 +88,9 @@ class TaskSpec:
     velocity_from_stepped_poses: bool = False
     # the model's whole mass once compiled (the original's settotalmass; models.compile_model)
     total_mass: float | None = None
+    local_rewards: bool = False  # StepResult.rewards: a team reward only
+    # run and learner settings the task asks for, beneath the config file: none
+    settings: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def n_agents(self) -> int:
@@ -103,6 +109,12 @@ class TaskSpec:
     @property
     def action_dims(self) -> list[int]:
         return [len(a.joints) for a in self.agents]
+
+    def adjacency(self):
+        """The agent graph of the MuJoCo body tree (simulator/graph.py, ``body_graph``)."""
+        from simulator.graph import body_graph  # it compiles the model
+
+        return body_graph(self).adjacency
 
 
 class TaskError(ValueError):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -61,6 +62,8 @@ class NoTermination:
 @dataclass(frozen=True)
 class WirelessSpec:
     """A wireless task, declared without building anything: its dims, graph and rules."""
+
+    env_class: ClassVar[str] = "simulator.wireless:WirelessVecEnv"
 
     name: str
     family: str

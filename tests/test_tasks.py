@@ -1,13 +1,19 @@
 """Every registered task builds, runs, has the documented shapes and truncates at its
 episode length (1000 steps; the wireless tasks 12)."""
 
+import os
+
 import numpy as np
 import pytest
 
+from coordinator.rundir import RunDir
+from coordinator.runners import start_run
 from simulator.catalog import task_info
 from simulator.env import make_env
 from simulator.interface import Discrete
-from simulator.tasks import TaskError, make_task, task_names
+from simulator.tasks import FAMILIES, TaskError, make_task, task_names
+from tests import toy_task
+from tests.cluster_util import ROOT, cfg, deterministic
 
 B = 2
 
@@ -15,7 +21,7 @@ B = 2
 @pytest.mark.parametrize("name", task_names())
 def test_task_runs_1000_steps_with_documented_shapes(name):
     # the cost mode the task asks for: a wireless user's own attempts are 0 or 1 per step
-    cost_mode = getattr(make_task(name), "settings", {}).get("cost_mode", "team")
+    cost_mode = make_task(name).settings.get("cost_mode", "team")
     env = make_env(name, num_envs=B, cost_mode=cost_mode)
     info = task_info(name)
     length = env.episode_length
@@ -93,3 +99,27 @@ def test_the_velocity_tasks_are_safety_gymnasiums():
     for name in ("halfcheetah_2x3_velocity", "halfcheetah_2x3", "coupled_halfcheetah_2x6"):
         model = make_env(name, num_envs=1).model
         assert model.body_mass.sum() == pytest.approx(14.0, abs=1e-12), name
+
+
+@pytest.mark.cluster
+def test_a_new_task_family_is_one_module_and_one_registry_line_on_both_transports(
+    tmp_path, monkeypatch
+):
+    """tests/toy_task.py's family (a spec, its environment, one Family entry), registered in
+    this process and, through a sitecustomize on PYTHONPATH, in every process the cluster
+    starts: Scal-MAPPO-L trains on it on both transports with the same numbers."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(toy_task.REGISTER)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(site), str(ROOT)]))
+    exec(toy_task.REGISTER, {})
+    over = {"task": "walk_3x1", "rollout_length": 20, "episode_length": 20, "steps": 160}
+    try:
+        runs = {}
+        for transport in ("zenoh", "inproc"):
+            start_run(cfg(transport, **over), tmp_path / transport).run(progress=False)
+            runs[transport] = deterministic(RunDir(tmp_path / transport).read_metrics())
+    finally:
+        FAMILIES.pop("walk")
+        make_task.cache_clear()
+    assert runs["zenoh"] == runs["inproc"] and len(runs["inproc"]) == 2
