@@ -36,7 +36,7 @@ def measure(calls: int) -> dict:
     from bus.keys import KeySpace
     from bus.schema import Header, wrap
     from coordinator.config import load_config
-    from node.learner import make_learner
+    from node.agent.learner import make_learner
 
     torch.set_num_threads(1)
     keys, secret = KeySpace("percall"), new_secret()

@@ -8,7 +8,7 @@ import json
 
 from coordinator.config import ConfigError
 from coordinator.presets import PRESETS
-from node.algorithms import RULES
+from node.rules.registry import RULES
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.tasks import make_task
 

@@ -9,8 +9,8 @@ from pathlib import Path
 
 from bus.schema import size_limits
 from coordinator.presets import PRESETS, PROFILES, Preset
-from node.algorithms import RULES
-from node.config import LEARNER_TABLES, LearnerConfig, consensus_length
+from node.agent.config import LEARNER_TABLES, LearnerConfig, consensus_length
+from node.rules.registry import RULES
 from simulator.catalog import Topology, make_topology
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.interface import COST_MODES, REWARD_MODES, Discrete

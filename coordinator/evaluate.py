@@ -13,7 +13,7 @@ import torch
 
 from coordinator.config import ConfigError, RunConfig
 from coordinator.rundir import CHECKPOINT_FILE, CONFIG_FILE, load_run_config
-from node.actors import Actor, make_actor
+from node.agent.actors import Actor, make_actor
 from simulator.catalog import Topology
 from simulator.env import MujocoVecEnv, make_env
 from simulator.saute import SauteEnv

@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 class Preset:
     """A named baseline: how agents update (``scheme``: sequential, passing the factor M
     along the token; simultaneous; or networked, simultaneous with values exchanged between
-    κ-hop neighbours), the actor-update rule (``update``, a name in node/algorithms.py), κ (None:
-    the user's κ; "diameter": the graph diameter, i.e. a global view), and the settings it
+    κ-hop neighbours), the actor-update rule (``update``, a name in node/rules/registry.py),
+    κ (None: the user's κ; "diameter": the graph diameter, i.e. a global view), and the settings it
     runs with: over the profile's, beneath the task's, the config file and --set (the
     reference's, where the profile's were tuned for another algorithm)."""
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from bus.keys import ProcessId
 from coordinator.rundir import TRAFFIC_FILE, load_run_config
-from node.algorithms import RULES
+from node.rules.registry import RULES
 
 
 def traffic_report(run_dir: str | Path) -> dict:

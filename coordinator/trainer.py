@@ -12,8 +12,9 @@ from tqdm import tqdm
 
 from coordinator.config import RunConfig
 from coordinator.rundir import RunDir, rows_per_episode
-from node.learner import make_learner
-from node.networked import drive_in_process
+from node.agent.learner import make_learner
+from node.networked.base import drive_in_process
+from node.rules.update import compound_factor
 from node.stacked import (
     StackedActing,
     stack_groups,
@@ -23,7 +24,6 @@ from node.stacked import (
     update_actors_stacked,
     update_critics_stacked,
 )
-from node.update import compound_factor
 from simulator.diagnostics import CostAlongX
 from simulator.env import make_groups
 from simulator.interface import group_slices

@@ -8,10 +8,10 @@ import sys
 import threading
 import time
 
+from bus.checks import NODE_REPORT_FIELDS, SIM_REPORT_FIELDS, report_check, token_check
 from bus.control import START, Position
 from bus.integrity import Keyring, new_secret
 from bus.keys import COORDINATOR, SIMULATOR, KeySpace, ProcessId, run_id_from
-from bus.schema import NODE_REPORT_FIELDS, SIM_REPORT_FIELDS, report_check, token_check
 from bus.session import Bus, endpoint_of
 from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from coordinator.cluster import LocalCluster

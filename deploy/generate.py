@@ -32,17 +32,12 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 
-import yaml
-
 from bus.keys import KeySpace
 from bus.session import SESSION_SETTINGS
 from deploy import security
+from deploy.manifests import CONTAINER_STATE, K8S_ROUTER, compose, kubernetes
 from simulator.tasks import TaskError, make_task
 
-K8S_ROUTER = "safehop-router"  # the router's Service name inside the cluster
-CONTAINER_UID = 10001  # the Dockerfile's non-root user (uid = gid), which the containers run as
-CONTAINER_STATE = "/var/lib/safehop"  # the image's state volume, owned by CONTAINER_UID
-STATE_VOLUME = "state"  # the compose file's named volume, mounted at CONTAINER_STATE
 GUIDE = "docs/deploy.md"
 
 
@@ -169,8 +164,12 @@ def generate(
             cfg = _nest(client, {**SESSION_SETTINGS, **clients.get(name, {})})
             written.append(_write(out / variant / f"{name}.json5", cfg, private=True))
     written += _systemd(place, out, names)
-    written.append(_write(out / "compose" / "docker-compose.yml", _compose(place, names)))
-    written.append(_write(out / "k8s" / "safehop.yaml", _kubernetes(place, out, names)))
+    in_container = commands(replace(place, state_dir=CONTAINER_STATE), len(names) - 1)
+    written.append(
+        _write(out / "compose" / "docker-compose.yml", compose(place, names, in_container))
+    )
+    manifest = kubernetes(place, out, names, commands(place, len(names) - 1))
+    written.append(_write(out / "k8s" / "safehop.yaml", manifest))
     written.append(_write(out / "PLACEMENT.txt", _placement(place, names)))
     return written
 
@@ -309,143 +308,6 @@ def _state_directory(state_dir: str) -> list[str]:
     if parts[:3] == ("/", "var", "lib") and len(parts) > 3:
         return [f"StateDirectory={'/'.join(parts[3:])}"]
     return []
-
-
-def _compose(place: Placement, names: list[str]) -> str:
-    """All processes on one Docker host (host networking: the configs' addresses hold).
-    The state lives in the compose project's named volume at the image's own state
-    directory, which the engine creates owned by the image's user: nothing to make by hand
-    on the host."""
-    cmds = commands(replace(place, state_dir=CONTAINER_STATE), len(names) - 1)
-    volumes = [f"{place.install_dir}:{place.install_dir}:ro", f"{STATE_VOLUME}:{CONTAINER_STATE}"]
-    services = {}
-    for name in ["coordinator", *names]:
-        services[name.replace("_", "-")] = {
-            "image": place.image,
-            "command": cmds[name][len(shlex.split(place.safehop)) :],
-            "entrypoint": shlex.split(place.safehop),
-            "network_mode": "host",
-            "user": f"{CONTAINER_UID}:{CONTAINER_UID}",
-            "volumes": list(volumes),
-            "restart": "no" if name == "coordinator" else "on-failure",
-            **({} if name == "coordinator" else {"depends_on": ["coordinator"]}),
-        }
-    compose = {"name": compose_project(place), "services": services, "volumes": {STATE_VOLUME: {}}}
-    return yaml.safe_dump(compose, sort_keys=False)
-
-
-def compose_project(place: Placement) -> str:
-    """The compose project's name; its state volume is ``<project>_state``."""
-    return f"safehop-{place.run}".lower()
-
-
-def _kubernetes(place: Placement, out: Path, names: list[str]) -> str:
-    """A namespace, one Secret per process (its config and credentials only: a pod cannot
-    read another process's key), the router's Service and one Deployment per process,
-    pinned to its host (kubernetes.io/hostname), keeping its saved state on that host."""
-    ns = f"safehop-{place.run}".lower()
-    docs: list[dict] = [
-        {"apiVersion": "v1", "kind": "Namespace", "metadata": {"name": ns}},
-        {
-            "apiVersion": "v1",
-            "kind": "Service",
-            "metadata": {"name": K8S_ROUTER, "namespace": ns},
-            "spec": {
-                "selector": {"app": "safehop", "role": "coordinator"},
-                "ports": [{"name": "zenoh", "port": place.port, "targetPort": place.port}],
-            },
-        },
-    ]
-    cmds = commands(place, len(names) - 1)
-    for name in ["coordinator", *names]:
-        host = place.router if name == "coordinator" else place.host_of(name)
-        role = name.replace("_", "-")
-        docs.append(
-            {
-                "apiVersion": "v1",
-                "kind": "Secret",
-                "metadata": {"name": f"safehop-{role}", "namespace": ns},
-                "type": "Opaque",
-                "stringData": _pod_files(out, name),
-            }
-        )
-        docs.append(_deployment(place, ns, name, host, cmds[name]))
-    return yaml.safe_dump_all(docs, sort_keys=False)
-
-
-def _pod_files(out: Path, name: str) -> dict[str, str]:
-    """What process ``name``'s pod may read: its Kubernetes config, its key and
-    certificate (or the router's dictionary), the CA certificate; the run's settings for
-    the coordinator."""
-    stem = security.ROUTER if name == "coordinator" else name
-    files = {f"{stem}.json5": (out / "k8s-zenoh" / f"{stem}.json5").read_text()}
-    own = [f"{stem}.key", f"{stem}.pem", f"{security.CA}.pem", security.keyring_file(name)]
-    if name == "coordinator":
-        own.append(security.DICTIONARY)
-        files["run.toml"] = (out / "run.toml").read_text()
-    for fname in own:
-        path = out / "secrets" / fname
-        if path.is_file():
-            files[fname] = path.read_text()
-    return files
-
-
-def _deployment(place, ns: str, name: str, host: str, cmd: list[str]) -> dict:
-    role = name.replace("_", "-")
-    inst = place.install_dir
-    # the pod's Secret is mounted where the commands and the configs look for its files
-    mounts = [
-        {"name": "config", "mountPath": f"{inst}/zenoh"},
-        {"name": "config", "mountPath": f"{inst}/secrets"},
-        {"name": "state", "mountPath": place.state_dir},
-    ]
-    if name == "coordinator":
-        mounts.append({"name": "config", "mountPath": f"{inst}/run.toml", "subPath": "run.toml"})
-    user = {"runAsUser": CONTAINER_UID, "runAsGroup": CONTAINER_UID, "runAsNonRoot": True}
-    container = {
-        "name": role,
-        "image": place.image,
-        # a host that loaded the image by hand (no registry) runs it even when tagged latest
-        "imagePullPolicy": "IfNotPresent",
-        "command": cmd,
-        "volumeMounts": mounts,
-        "securityContext": user,
-    }
-    # the kubelet creates a missing hostPath owned by root: hand it to the container's user
-    owner = {
-        "name": "state-owner",
-        "image": place.image,
-        "command": ["chown", f"{CONTAINER_UID}:{CONTAINER_UID}", place.state_dir],
-        "volumeMounts": [{"name": "state", "mountPath": place.state_dir}],
-        "securityContext": {"runAsUser": 0},
-    }
-    if name == "coordinator":
-        container["ports"] = [{"containerPort": place.port}]
-    return {
-        "apiVersion": "apps/v1",
-        "kind": "Deployment",
-        "metadata": {"name": f"safehop-{role}", "namespace": ns},
-        "spec": {
-            "replicas": 1,
-            "strategy": {"type": "Recreate"},  # never two of the same process at once
-            "selector": {"matchLabels": {"app": "safehop", "role": role}},
-            "template": {
-                "metadata": {"labels": {"app": "safehop", "role": role}},
-                "spec": {
-                    "nodeSelector": {"kubernetes.io/hostname": host},
-                    "initContainers": [owner],
-                    "containers": [container],
-                    "volumes": [
-                        {"name": "config", "secret": {"secretName": f"safehop-{role}"}},
-                        {
-                            "name": "state",
-                            "hostPath": {"path": place.state_dir, "type": "DirectoryOrCreate"},
-                        },
-                    ],
-                },
-            },
-        },
-    }
 
 
 def _placement(place: Placement, names: list[str]) -> str:

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from bus.control import Stall
-from node.learner import Learner
+from node.agent.learner import Learner
 from node.stacked import (
     StackedActing,
     stack_groups,

@@ -21,22 +21,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bus.checks import columns_problem, consensus_check, group_problem, peer_check, token_check
 from bus.control import START, IterationStore, Position, Stall, rewind_from, run_role
 from bus.keys import COORDINATOR, SIMULATOR
-from bus.schema import (
-    columns_problem,
-    consensus_check,
-    group_problem,
-    peer_check,
-    token_check,
-)
 from bus.session import Bus
 from bus.traffic import CpuSplit, cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
-from node.algorithms import RULES
+from node.agent.learner import Learner, make_learner
 from node.host import HostStacks, host_stacks
-from node.learner import Learner, make_learner
+from node.rules.registry import RULES
+from node.rules.update import compound_factor
 from node.stacked import stacks_acting, stacks_actor_updates, stacks_critics
-from node.update import compound_factor
 from simulator.interface import group_slices
 
 

@@ -15,10 +15,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from node import optim
-from node.actors import GaussianActor, gaussian_entropy, gaussian_log_prob
-from node.learner import Learner, critic_stats, value_loss
-from node.update import Batch, PPOClip, clipped_surrogate
+from node.agent import optim
+from node.agent.actors import GaussianActor, gaussian_entropy, gaussian_log_prob
+from node.agent.critics import critic_stats, value_loss
+from node.agent.learner import Learner
+from node.rules.update import Batch, PPOClip, clipped_surrogate
 
 
 def stacks_acting(learner: Learner) -> bool:

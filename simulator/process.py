@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bus.checks import columns_problem, group_problem
 from bus.control import START, IterationStore, Position, Stall, rewind_from, run_role
 from bus.keys import SIMULATOR
-from bus.schema import columns_problem, group_problem
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from simulator.env import make_groups

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from node.update import Batch
+from node.rules.update import Batch
 
 N, OBS, ACT = 64, 5, 2
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from node.gae import RunningNorm, gae
-from node.lagrange import LAGRANGE_RULES, AdamLambda, Lagrangian, MappoLLambda, PidLambda
-from node.update import clipped_surrogate, compound_factor
+from node.agent.gae import RunningNorm, gae
+from node.rules.lagrange import LAGRANGE_RULES, AdamLambda, Lagrangian, MappoLLambda, PidLambda
+from node.rules.update import clipped_surrogate, compound_factor
 
 
 def test_gae_with_a_terminal_in_the_middle():
@@ -167,8 +167,8 @@ def test_fall_scale_slows_lambdas_fall_and_leaves_its_rise():
 
 
 def test_each_lambda_rule_is_one_class_built_from_its_own_fields():
-    from node.config import LagrangeConfig
-    from node.lagrange import make_lagrangian
+    from node.agent.config import LagrangeConfig
+    from node.rules.lagrange import make_lagrangian
 
     cfg = LagrangeConfig(rule="pid", init=0.3, kp=0.7, ki=0.2, max=9.0, lr=5.0)
     pid = make_lagrangian(cfg, gamma=0.9)

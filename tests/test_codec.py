@@ -92,7 +92,8 @@ def test_missing_fields_and_wrong_container():
 def test_the_token_check_of_a_simultaneous_update():
     """A parallel token goes from the coordinator to order[pos] and straight back, with no
     factor; anything else is refused with the reason."""
-    from bus.schema import Header, token_check
+    from bus.checks import token_check
+    from bus.schema import Header
 
     def check(receiver, msg, sender):
         return token_check(receiver, 3, 10)(msg, Header(1, sender, 0, 0))

@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from coordinator.cli import main
-from deploy.generate import CONTAINER_STATE, CONTAINER_UID, STATE_VOLUME
+from deploy.manifests import CONTAINER_STATE, CONTAINER_UID, STATE_VOLUME
 from tests.cluster_util import ROOT
 
 INSTRUCTIONS = {

@@ -17,7 +17,8 @@ from coordinator.cli import main
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from coordinator.traffic import traffic_report
-from deploy.generate import CONTAINER_UID, STATE_VOLUME, compose_project, read_hosts
+from deploy.generate import read_hosts
+from deploy.manifests import CONTAINER_UID, STATE_VOLUME, compose_project
 from tests.cluster_util import ROOT, cfg, deterministic
 from tests.podman_util import REPORT, Podman, base_image, build, engine, image_mb
 

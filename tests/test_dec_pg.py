@@ -1,23 +1,24 @@
-"""safe-dec-pg (node/dec_pg.py, node/tracking.py): the Metropolis weights, the joint policy's
-gradient against autograd, gradient tracking's invariant, the dual step, the consensus
-message's checks and grants, and a run over the bus (access control on) that equals the
-in-process run, with its traffic exactly the model's and a resume that continues the
-same numbers."""
+"""safe-dec-pg (node/networked/dec_pg.py, node/networked/tracking.py): the Metropolis weights,
+the joint policy's gradient against autograd, gradient tracking's invariant, the dual step,
+the consensus message's checks and grants, and a run over the bus (access control on) that
+equals the in-process run, with its traffic exactly the model's and a resume that continues
+the same numbers."""
 
 import numpy as np
 import pytest
 import torch
 
+from bus.checks import consensus_check
 from bus.keys import KeySpace
-from bus.schema import Header, consensus_check
+from bus.schema import Header
 from coordinator.config import ConfigError, load_config
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import traffic_report
 from deploy.security import grants
-from node.config import LearnerConfig
-from node.dec_pg import policy_gradient, to_go
-from node.tracking import GradientTracking, metropolis_weights
+from node.agent.config import LearnerConfig
+from node.networked.dec_pg import policy_gradient, to_go
+from node.networked.tracking import GradientTracking, metropolis_weights
 from simulator.catalog import make_topology
 from tests.cluster_util import cfg, deterministic
 
@@ -135,7 +136,7 @@ def test_safe_dec_pg_on_the_secure_cluster_equals_in_process_and_resumes(tmp_pat
 
 
 def test_the_torch_actor_that_eval_loads_is_the_agent_s_block_of_its_copy():
-    from node.learner import make_learner
+    from node.agent.learner import make_learner
 
     run = load_config(None, {"task": "wireless_2x3", "preset": "safe-dec-pg"})
     learner = make_learner(run, run.topology(), 2)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from bus.schema import SIM_REPORT_FIELDS, report_check
+from bus.checks import SIM_REPORT_FIELDS, report_check
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from simulator.diagnostics import X_BINS, CostAlongX, column_names

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from node import optim
-from node.config import LagrangeConfig, LearnerConfig
-from node.learner import Learner
+from node.agent import optim
+from node.agent.config import LagrangeConfig, LearnerConfig
+from node.agent.learner import Learner
 
 T, B, OBS, ACT = 20, 3, 6, 2
 
@@ -100,7 +100,7 @@ def test_a_fresh_policy_acts_like_a_mean_zero_gaussian_on_manyagent_ant():
     so a fresh policy scores within 10% of a mean-zero Gaussian of the same σ₀; with
     PyTorch's default head it started about 350 lower (docs/algorithm.md)."""
     from coordinator.config import load_config
-    from node.learner import make_learner
+    from node.agent.learner import make_learner
     from simulator.env import MujocoVecEnv
 
     run = load_config(None, {"task": "manyagent_ant_6x1", "num_envs": 4, "kappa": 1})
@@ -137,7 +137,7 @@ def test_a_fresh_policy_acts_like_a_mean_zero_gaussian_on_manyagent_ant():
 
 
 def test_the_learner_picks_its_actor_from_the_action_space():
-    from node.actors import CategoricalActor, GaussianActor, make_actor
+    from node.agent.actors import CategoricalActor, GaussianActor, make_actor
     from simulator.env import MujocoVecEnv
     from simulator.interface import Box, Discrete
 
@@ -199,7 +199,7 @@ def test_a_learner_never_imports_the_compiler_stack():
 import io, sys
 import numpy as np, torch
 from coordinator.config import load_config
-from node.learner import make_learner
+from node.agent.learner import make_learner
 cfg = load_config(None, {"task": "manyagent_ant_2x3", "num_envs": 2, "rollout_length": 8,
                          "transport": "inproc"})
 learner = make_learner(cfg, cfg.topology(), 0)
@@ -246,7 +246,7 @@ def test_the_cost_critic_has_its_own_value_clip():
 
 
 def test_the_running_cost_scale_is_a_moving_average_and_survives_a_checkpoint():
-    from node.learner import RUNNING_COST_SCALE_DECAY
+    from node.agent.learner import RUNNING_COST_SCALE_DECAY
 
     cfg = LearnerConfig(minibatches=4, cost_advantage="running")
     learner, _ = _filled(cfg=cfg)
@@ -279,11 +279,11 @@ def test_gradient_clip_is_torchs_bit_for_bit(max_norm):
 
 
 def test_a_node_process_and_the_configs_load_without_mujoco_or_the_coordinator():
-    """The learning side reads the env's interface only: node.process and node.algorithms
+    """The learning side reads the env's interface only: node.process and node.rules.registry
     import no MuJoCo (a learner machine need not have it), and the rule registry no torch."""
     script = """
 import sys
-import node.algorithms, node.config
+import node.rules.registry, node.agent.config
 print(sorted(m for m in ("torch", "mujoco") if m in sys.modules))
 import node.process
 print(sorted(m for m in ("mujoco", "simulator.env", "coordinator") if m in sys.modules))

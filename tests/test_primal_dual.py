@@ -1,20 +1,21 @@
-"""primal-dual-ac (node/primal_dual.py): the occupancy, utility and dual against hand-computed
-values, the κ-hop mean score over real neighbours only, the peer messages' checks, and a
-run over the bus (access control on) that equals the in-process run, with its traffic
-exactly the model's and a resume that continues the same numbers."""
+"""primal-dual-ac (node/networked/primal_dual.py): the occupancy, utility and dual against
+hand-computed values, the κ-hop mean score over real neighbours only, the peer messages'
+checks, and a run over the bus (access control on) that equals the in-process run, with its
+traffic exactly the model's and a resume that continues the same numbers."""
 
 import numpy as np
 import pytest
 import torch
 
+from bus.checks import peer_check
 from bus.keys import KeySpace
-from bus.schema import Header, peer_check
+from bus.schema import Header
 from coordinator.config import ConfigError, load_config
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
 from coordinator.traffic import traffic_report
-from node.learner import make_learner
-from node.primal_dual import dual_multiplier, occupancy, utility
+from node.agent.learner import make_learner
+from node.networked.primal_dual import dual_multiplier, occupancy, utility
 from tests.cluster_util import cfg, deterministic
 
 GAMMA, STEPS = 0.7, 12

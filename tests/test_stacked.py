@@ -9,8 +9,8 @@ import pytest
 from coordinator.config import load_config
 from coordinator.rundir import TIMING_COLUMNS, RunDir
 from coordinator.runners import resume_run, start_run
-from node.config import LearnerConfig
-from node.learner import Learner
+from node.agent.config import LearnerConfig
+from node.agent.learner import Learner
 from node.stacked import (
     StackedActing,
     stack_groups,
@@ -117,7 +117,7 @@ def test_stacked_actor_update_is_each_agents_own(space, obs_dim):
 def test_groups_follow_the_input_shapes():
     """wireless 5x5 with κ = 1: corner, edge and interior agents see 3, 4 and 5 states,
     so they form three stacks, each of one actor architecture."""
-    from node.learner import make_learner
+    from node.agent.learner import make_learner
 
     cfg = load_config(None, {"transport": "inproc", "task": "wireless_5x5", "kappa": 1})
     topology = cfg.topology()

@@ -1,4 +1,4 @@
-"""The trust-region rules (node/trust_region.py): conjugate gradient, the Fisher-vector
+"""The trust-region rules (node/rules/trust_region.py): conjugate gradient, the Fisher-vector
 product, a HATRPO step that keeps the KL bound, and the hatrpo preset end to end: the Zenoh
 cluster equals the in-process trainer bit for bit, and a resumed run equals an unbroken one."""
 
@@ -9,10 +9,10 @@ import torch
 from coordinator.config import load_config
 from coordinator.rundir import RunDir
 from coordinator.runners import resume_run, start_run
-from node.actors import CategoricalActor, GaussianActor
-from node.config import LearnerConfig
-from node.lagrange import MappoLLambda
-from node.trust_region import (
+from node.agent.actors import CategoricalActor, GaussianActor
+from node.agent.config import LearnerConfig
+from node.rules.lagrange import MappoLLambda
+from node.rules.trust_region import (
     HATRPO,
     MACPO,
     conjugate_gradient,
@@ -62,7 +62,7 @@ def _double_backward_fisher(actor, obs, v):
 
 @pytest.mark.parametrize("kind", ["gaussian", "categorical", "linear"])
 def test_the_gauss_newton_fisher_product_is_the_double_backward_hessian(kind):
-    """node/fisher.py's J and Jᵀ by hand give autograd's Hessian of the KL to rounding,
+    """node/rules/fisher.py's J and Jᵀ by hand give autograd's Hessian of the KL to rounding,
     for each of several vectors at once."""
     torch.manual_seed(1)
     cfg = LearnerConfig(hidden=8, update="safe-dec-pg" if kind == "linear" else "ppo")

@@ -9,12 +9,12 @@ import torch
 from coordinator.presets import PRESETS
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
-from node.actors import GaussianActor
-from node.algorithms import LEARNER_INPUTS, PHASE_KINDS, RULES, make_update_rule
-from node.config import LearnerConfig
-from node.lagrange import Lagrangian, MappoLLambda, PidLambda
-from node.trust_region import HATRPO
-from node.update import PPOClip, PPOLagrangian, ScorePolicyGradient
+from node.agent.actors import GaussianActor
+from node.agent.config import LearnerConfig
+from node.rules.lagrange import Lagrangian, MappoLLambda, PidLambda
+from node.rules.registry import LEARNER_INPUTS, PHASE_KINDS, RULES, make_update_rule
+from node.rules.trust_region import HATRPO
+from node.rules.update import PPOClip, PPOLagrangian, ScorePolicyGradient
 from tests import toy_rule
 from tests.batches import ACT, OBS, N, random_batch
 from tests.cluster_util import ROOT, cfg, deterministic

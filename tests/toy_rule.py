@@ -4,8 +4,8 @@ transports). PPO-clip on the sign of the reward advantage."""
 
 import torch
 
-from node.lagrange import Lagrangian
-from node.update import PPOClip
+from node.rules.lagrange import Lagrangian
+from node.rules.update import PPOClip
 
 
 class SignAdvantagePPO(PPOClip):
@@ -17,7 +17,7 @@ class SignAdvantagePPO(PPOClip):
 
 REGISTER = """
 from coordinator.presets import PRESETS, Preset
-from node.algorithms import RULES, RuleSpec
+from node.rules.registry import RULES, RuleSpec
 
 RULES["sign-ppo"] = RuleSpec("sign-ppo", "tests.toy_rule:SignAdvantagePPO")
 PRESETS["sign-happo"] = Preset("sequential", "sign-ppo", "diameter", "HAPPO on sign(A)")

@@ -1,11 +1,11 @@
-"""The actor-update rule of ``safe-dec-pg`` (node/dec_pg.py): consensus on the copies of
+"""The actor-update rule of ``safe-dec-pg`` (node/networked/dec_pg.py): consensus on the copies of
 the joint policy, gradient tracking, and the perturbed dual step. Plain numpy."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from node.config import LearnerConfig
+from node.agent.config import LearnerConfig
 
 
 def metropolis_weights(links: tuple[tuple[int, ...], ...], agent: int) -> dict[int, float]:

@@ -22,9 +22,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from node.config import consensus_length
-from node.networked import Exchange, NetworkedLearner
-from node.tracking import metropolis_weights
+from node.agent.config import consensus_length
+from node.networked.base import Exchange, NetworkedLearner
+from node.networked.tracking import metropolis_weights
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -125,7 +125,7 @@ class SafeDecPGLearner(NetworkedLearner):
         return self.links[self.agent] if phase == "consensus" else self.neighbours
 
     def exchange(self, progress: float) -> Exchange:
-        """This agent's update of one iteration as a coroutine (node/primal_dual.py's
+        """This agent's update of one iteration as a coroutine (node/networked/primal_dual.py's
         protocol): it yields (phase, what it sends) and is sent {j: what j sent}."""
         actions = yield "actions", self.own_actions()
         gradient = self.local_gradient(np.stack([actions[j] for j in range(len(self.links))]))

@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from node import optim
-from node.actors import mlp
-from node.learner import _INIT_LOCK
-from node.networked import Exchange, NetworkedLearner
+from node.agent import optim
+from node.agent.actors import mlp
+from node.agent.learner import _INIT_LOCK
+from node.networked.base import Exchange, NetworkedLearner
 
 
 def occupancy(

@@ -1,7 +1,7 @@
 """Actor-update rules: how one agent turns its batch and the sequential factor M into a new
 policy. PPO-clip is the base; a variant overrides the hooks it changes (the way OmniSafe's
 ``PPOLag(PPO)`` does). A new rule is a class here or in its own module (the trust-region
-ones: node/trust_region.py) and one ``RuleSpec`` in node/algorithms.py's ``RULES``.
+ones: node/rules/trust_region.py) and one ``RuleSpec`` in node/rules/registry.py's ``RULES``.
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from node import optim
-from node.config import LearnerConfig
-from node.gae import normalize_advantages
-from node.lagrange import Lagrangian
+from node.agent import optim
+from node.agent.config import LearnerConfig
+from node.agent.gae import normalize_advantages
+from node.rules.lagrange import Lagrangian
 
 
 def clipped_surrogate(
@@ -53,7 +53,7 @@ class Batch:
     reward_value: np.ndarray  # [N] the reward critic's prediction at collection (normalised)
     cost_value: np.ndarray  # [N] the cost critic's, likewise
     episode_cost: float  # J_c: this agent's mean episode cost in the rollout
-    cost_scale: float = 1.0  # σ̄ of the "running" cost advantage (node/learner.py)
+    cost_scale: float = 1.0  # σ̄ of the "running" cost advantage (node/agent/learner.py)
 
     def __len__(self) -> int:
         return len(self.logp)
@@ -176,9 +176,9 @@ class PPOLagrangian(PPOClip):
 
 
 class ScorePolicyGradient:
-    """The primal-dual actor-critic's step (node/primal_dual.py): one plain policy-gradient
-    step on −mean(score · log π(a | s)), the score per sample given (no ratio, no clip, no
-    baseline, as the reference's)."""
+    """The primal-dual actor-critic's step (node/networked/primal_dual.py): one plain
+    policy-gradient step on −mean(score · log π(a | s)), the score per sample given (no
+    ratio, no clip, no baseline, as the reference's)."""
 
     def __init__(self, cfg: LearnerConfig):
         self.cfg = cfg

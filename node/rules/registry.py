@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from node.config import LearnerConfig
+    from node.agent.config import LearnerConfig
 
 # where a rule's message phases travel: "peer" keys reach the κ-hop neighbours,
 # "consensus" keys the neighbours on the communication graph
@@ -33,7 +33,7 @@ class RuleSpec:
 
     name: str
     update: str
-    learner: str = "node.learner:Learner"
+    learner: str = "node.agent.learner:Learner"
     learner_inputs: tuple[str, ...] = ()
     phases: tuple[tuple[str, str], ...] = ()
     linear_policy: bool = False
@@ -56,21 +56,21 @@ class RuleSpec:
 RULES: dict[str, RuleSpec] = {
     spec.name: spec
     for spec in (
-        RuleSpec("ppo", "node.update:PPOClip"),
-        RuleSpec("ppo-lag", "node.update:PPOLagrangian"),
-        RuleSpec("hatrpo", "node.trust_region:HATRPO"),
-        RuleSpec("macpo", "node.trust_region:MACPO"),
+        RuleSpec("ppo", "node.rules.update:PPOClip"),
+        RuleSpec("ppo-lag", "node.rules.update:PPOLagrangian"),
+        RuleSpec("hatrpo", "node.rules.trust_region:HATRPO"),
+        RuleSpec("macpo", "node.rules.trust_region:MACPO"),
         RuleSpec(
             "primal-dual",
-            "node.update:ScorePolicyGradient",
-            learner="node.primal_dual:PrimalDualLearner",
+            "node.rules.update:ScorePolicyGradient",
+            learner="node.networked.primal_dual:PrimalDualLearner",
             learner_inputs=("neighbours",),
             phases=(("actions", "peer"), ("scores", "peer")),
         ),
         RuleSpec(
             "safe-dec-pg",
-            "node.tracking:GradientTracking",
-            learner="node.dec_pg:SafeDecPGLearner",
+            "node.networked.tracking:GradientTracking",
+            learner="node.networked.dec_pg:SafeDecPGLearner",
             learner_inputs=("neighbours", "links"),
             phases=(("actions", "peer"), ("consensus", "consensus")),
             linear_policy=True,

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from node.algorithms import RULES
-from node.lagrange import LAGRANGE_RULES
+from node.rules.lagrange import LAGRANGE_RULES
+from node.rules.registry import RULES
 
 EPISODE_COSTS = ("episodes", "rate", "window")
 COST_ADVANTAGES = ("normalize", "running")
@@ -19,7 +19,7 @@ class LagrangeConfig:
     """λ of the Lagrangian rule ([learner.lagrange]; docs/algorithm.md). Defaults are
     MAPPO-L's: its per-minibatch rule with α_λ = 1e-7, J_c over the episodes that ended."""
 
-    rule: str = "mappo-l"  # node/lagrange.py's LAGRANGE_RULES: "mappo-l", "adam" or "pid"
+    rule: str = "mappo-l"  # node/rules/lagrange.py's LAGRANGE_RULES: "mappo-l", "adam" or "pid"
     init: float = 0.78  # λ₀ (pid sets λ from its integral before the first update)
     lr: float = 1e-7  # mappo-l: α_λ per minibatch; adam: the step size per iteration
     kp: float = 0.1  # pid gains, on the error normalised by the limit
@@ -193,7 +193,7 @@ class LearnerConfig:
     value_coef: float = 1.0
     # the cost advantage per batch: "normalize", (A_c − mean)/std as MACPO's MAPPO-L; "running",
     # (A_c − mean)/σ̄ with σ̄² a moving average of the batches' variance
-    # (node/learner.py), so that a surge which triples σ(A_c) in one batch does not
+    # (node/agent/learner.py), so that a surge which triples σ(A_c) in one batch does not
     # cut the penalty per unit of cost by three
     cost_advantage: str = "normalize"
     update: str = "ppo-lag"  # the actor-update rule; a preset sets it

@@ -8,102 +8,27 @@ The κ-hop input of agent i is the concatenation s_j for j in N_i^κ in ascendin
 from __future__ import annotations
 
 import threading
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import numpy as np
 import torch
 from torch import nn
 
-from node import optim
-from node.actors import inference_plan, make_actor, mlp, run_plan
-from node.algorithms import RULES, make_update_rule
-from node.config import LearnerConfig
-from node.gae import RunningNorm, gae
-from node.lagrange import make_lagrangian
-from node.update import Batch
+from node.agent import optim
+from node.agent.actors import inference_plan, make_actor, mlp, run_plan
+from node.agent.buffer import RolloutBuffer
+from node.agent.config import LearnerConfig
+from node.agent.critics import critic_stats, value_loss
+from node.agent.gae import RunningNorm, gae
+from node.rules.lagrange import make_lagrangian
+from node.rules.registry import RULES, make_update_rule
+from node.rules.update import Batch
 from simulator.interface import ActionSpace, Box, Discrete
 
 _INIT_LOCK = threading.Lock()
 # the "running" cost advantage's σ̄² moves a tenth of the way to each batch's variance: a
 # surge of a few iterations barely moves it, the run's costly start is forgotten in ~20
 RUNNING_COST_SCALE_DECAY = 0.9
-
-
-@dataclass
-class Rollout:
-    """One agent's rollout, [T, B, ...] arrays."""
-
-    obs: np.ndarray
-    actions: np.ndarray
-    logp: np.ndarray
-    rewards: np.ndarray
-    costs: np.ndarray
-    terminated: np.ndarray
-    done: np.ndarray
-    final_obs: np.ndarray  # obs of the last state of an episode that ended at t (else zeros)
-
-
-class RolloutBuffer:
-    """[T, B] storage filled one group of copies at a time (each copy has its own row)."""
-
-    def __init__(self, steps: int, envs: int, obs_dim: int, act_dim: int):
-        self.steps, self.envs = steps, envs
-        self.rows = np.zeros(envs, dtype=np.int64)
-        z = lambda *s: np.zeros((steps, envs, *s), dtype=np.float32)  # noqa: E731
-        self.data = Rollout(z(obs_dim), z(act_dim), z(), z(), z(), z(), z(), z(obs_dim))
-
-    def add(self, copies: slice, obs, actions, logp, reward, cost, terminated, done, final_obs):
-        t = int(self.rows[copies][0])
-        if t >= self.steps:
-            raise RuntimeError(f"rollout buffer full ({self.steps} steps)")
-        d, c = self.data, copies
-        d.obs[t, c], d.actions[t, c], d.logp[t, c] = obs, actions, logp
-        d.rewards[t, c], d.costs[t, c], d.terminated[t, c], d.done[t, c] = (
-            reward,
-            cost,
-            terminated,
-            done,
-        )
-        d.final_obs[t, c] = np.where(np.asarray(done)[:, None] > 0, final_obs, 0.0)
-        self.rows[c] += 1
-
-    @property
-    def t(self) -> int:
-        return int(self.rows.min())
-
-    @property
-    def full(self) -> bool:
-        return bool((self.rows == self.steps).all())
-
-    def clear(self) -> None:
-        self.rows[:] = 0
-
-
-def value_loss(
-    pred: torch.Tensor, target: torch.Tensor, anchor: torch.Tensor, clip: float, delta: float
-) -> torch.Tensor:
-    """Huber loss per sample, clipped as in MAPPO: the prediction may move at most ``clip``
-    (normalised units) from its value at collection before the loss stops rewarding it."""
-    loss = nn.functional.huber_loss(pred, target, reduction="none", delta=delta)
-    if clip > 0:
-        clipped = anchor + (pred - anchor).clamp(-clip, clip)
-        loss = torch.max(
-            loss, nn.functional.huber_loss(clipped, target, reduction="none", delta=delta)
-        )
-    return loss
-
-
-def critic_stats(losses: list[torch.Tensor], clipped: list[torch.Tensor]) -> dict:
-    """An iteration's critic statistics from its minibatches' [reward, cost] losses and the
-    fractions of samples their value clips held back."""
-    lr, lc = torch.stack(losses).mean(0).tolist()
-    clip_r, clip_c = torch.stack(clipped).mean(0).tolist()
-    return {
-        "critic_loss": lr,
-        "cost_critic_loss": lc,
-        "critic_clip_fraction": clip_r,
-        "cost_critic_clip_fraction": clip_c,
-    }
 
 
 def make_learner(run, topology, agent: int) -> Learner:

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from node.lagrange import Lagrangian
-from node.update import Batch, PPOClip
+from node.rules.lagrange import Lagrangian
+from node.rules.update import Batch, PPOClip
 
 
 def flat(tensors: Iterable[torch.Tensor]) -> torch.Tensor:
@@ -62,7 +62,7 @@ def fisher_vector_product(
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """v ↦ (F + damping·I) v for one v [P] or each row of v [k, P], with F the Fisher
     matrix at ``obs``: the Hessian of the mean KL(π_now ‖ π) at π = π_now, which the
-    policy gives in Gauss-Newton form (``fisher_product``, node/fisher.py)."""
+    policy gives in Gauss-Newton form (``fisher_product``, node/rules/fisher.py)."""
     fisher = actor.fisher_product(obs)
 
     def product(v: torch.Tensor) -> torch.Tensor:

@@ -11,9 +11,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from node.algorithms import RULES
-from node.config import LearnerConfig
-from node.fisher import PlanJacobian
+from node.agent.config import LearnerConfig
+from node.rules.fisher import PlanJacobian
+from node.rules.registry import RULES
 from simulator.interface import ActionSpace, Box, Discrete
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -132,7 +132,7 @@ class GaussianActor(nn.Module):
     def fisher_product(self, obs: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
         """V [k, P] ↦ F V: F the Fisher matrix at ``obs`` (the Hessian of the mean
         KL(π_now ‖ π) at π_now) in ``parameters()`` order, σ's parameter first. The KL's
-        Hessian is 1/σ² in the mean and 2 in log σ, whatever the state (node/fisher.py)."""
+        Hessian is 1/σ² in the mean and 2 in log σ, whatever the state (node/rules/fisher.py)."""
         jacobian = PlanJacobian(self._plan, obs)
         weight = torch.exp(-2 * self.log_std()) / len(obs)
         dlog_std = (1 - torch.sigmoid(self.std_param / self.x_coef)) / self.x_coef

@@ -14,7 +14,7 @@ d, one class per rule, each built from the fields of ``[learner.lagrange]`` it r
 With ``error_clip`` c > 0 the adaptive rules step on the error in units of d clipped to
 ±c, and they scale an error under the limit (J_c < d) by ``fall_scale``, so that λ can
 fall slower than it rises.
-The adaptive rules pair with the advantage (A − λA_c)/(1 + λ) (node/update.py)."""
+The adaptive rules pair with the advantage (A − λA_c)/(1 + λ) (node/rules/update.py)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 if TYPE_CHECKING:
-    from node.config import LagrangeConfig
+    from node.agent.config import LagrangeConfig
 
 ADAM_BETA1, ADAM_BETA2, ADAM_EPS = 0.9, 0.999, 1e-8
 

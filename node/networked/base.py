@@ -8,7 +8,7 @@ from collections.abc import Generator
 
 import numpy as np
 
-from node.learner import Learner
+from node.agent.learner import Learner
 from simulator.interface import Discrete
 
 # yields (phase, what this agent sends), is sent {j: what agent j sent} for the agents of

@@ -18,7 +18,7 @@ import torch
 from torch.nn import functional as F
 
 if TYPE_CHECKING:
-    from node.actors import Plan
+    from node.agent.actors import Plan
 
 
 class PlanJacobian:

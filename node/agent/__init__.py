@@ -1,0 +1,1 @@
+"""The agent: its learner, policies, optimiser, advantages and configuration."""
