@@ -55,7 +55,7 @@ from coordinator.traffic import TRAFFIC_FILE, traffic_report
 SETTINGS = {"num_envs": 16}  # the rollout length is the preset's or the profile's
 WIRELESS_PPO_ROLLOUT = 96  # 8 twelve-step episodes per copy, where the profile has 1000
 # λ's Adam step, 0.14 per 1000-step rollout scaled to the same step per env step: at 0.14
-# per 96-step rollout λ swung the cost between 2 and 8 (docs/results-history.md). The rule is
+# per 96-step rollout λ swung the cost between 2 and 8 (docs/ablations.md, row W1). The rule is
 # pinned to Adam, the rule these rows ran with, as the default profile's pid integral
 # steps once per update and would rise 10x faster per env step at this rollout length.
 WIRELESS_PPO_LAMBDA = {

@@ -153,7 +153,7 @@ def consensus_length(action_counts: list[int], input_dims: list[int]) -> int:
 class DecPGConfig:
     """The Safe Dec-PG-style update ([learner.dec_pg]; docs/algorithm.md). The paper's
     settings are not published in what we could reach; these were chosen on wireless_5x5
-    (docs/results-history.md)."""
+    (docs/ablations.md)."""
 
     step: float = 0.1  # α: θ_i ← Σ_j W_ij θ_j + α·y_i (the paper's figure: 0.1 to start)
     dual_lr: float = 0.05  # β of the dual step
