@@ -18,6 +18,14 @@ from coordinator.rundir import TIMING_COLUMNS, RunDir
 from coordinator.runners import start_run
 
 ROOT = Path(__file__).resolve().parents[1]
+# the tests' small run: short, cheap, and still every part of an iteration
+SMALL_RUN = {
+    "task": "halfcheetah_2x3",
+    "num_envs": 4,
+    "rollout_length": 200,
+    "episode_length": 200,
+    "learner.minibatches": 4,
+}
 
 
 def processes_of_run(run_id: str) -> list[int]:
@@ -53,12 +61,8 @@ def kill_all(pids: list[int]) -> None:
 def cfg(transport, **over):
     base = {
         "transport": transport,
-        "task": "halfcheetah_2x3",
-        "num_envs": 4,
-        "rollout_length": 200,
-        "episode_length": 200,
+        **SMALL_RUN,
         "steps": 1600,
-        "learner.minibatches": 4,
         "endpoint": free_endpoint(),
         "startup_timeout_s": 90.0,
         "env_groups": 2,  # the pipelined path: groups in flight
@@ -69,11 +73,7 @@ def cfg(transport, **over):
 
 # cfg()'s settings as `--set KEY=VALUE` values, for runs started from the command line
 CLI_SETTINGS = {
-    "task": '"halfcheetah_2x3"',
-    "num_envs": 4,
-    "rollout_length": 200,
-    "episode_length": 200,
-    "learner.minibatches": 4,
+    **{k: f'"{v}"' if isinstance(v, str) else v for k, v in SMALL_RUN.items()},
     "env_groups": 2,
     "startup_timeout_s": 120,
 }

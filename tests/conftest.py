@@ -3,6 +3,8 @@ over Zenoh (minutes each). ``pytest -m "not cluster"`` is the quick loop; CI run
 
 import pytest
 
+from tests.cluster_util import SMALL_RUN
+
 CLUSTER_MODULES = {"test_cluster", "test_recovery", "test_hostile", "test_secure", "test_netns"}
 
 
@@ -33,6 +35,18 @@ def _no_zenoh_outside_cluster_tests(request, monkeypatch):
         )
 
     monkeypatch.setattr(zenoh, "open", refuse)
+
+
+@pytest.fixture
+def small_run():
+    """The tests' small in-process run (``SMALL_RUN``, three iterations) as a builder:
+    ``small_run(**overrides)`` is ``load_config`` with them on top."""
+    from coordinator.config import load_config
+
+    def build(**over):
+        return load_config(None, {"transport": "inproc", **SMALL_RUN, "steps": 3 * 800, **over})
+
+    return build
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -19,7 +19,7 @@ from coordinator.runners import start_run
 from coordinator.traffic import traffic_report
 from deploy.generate import read_hosts
 from deploy.manifests import CONTAINER_UID, STATE_VOLUME, compose_project
-from tests.cluster_util import ROOT, cfg, deterministic
+from tests.cluster_util import ROOT, SMALL_RUN, cfg, deterministic
 from tests.podman_util import REPORT, Podman, base_image, build, engine, image_mb
 
 pytestmark = pytest.mark.cluster
@@ -27,14 +27,8 @@ pytestmark = pytest.mark.cluster
 TAG = "localhost/safehop:test"
 RUN = "composetest"
 PORT = 17447  # not the default, so a stray router of another test cannot answer
-SETTINGS = {  # tests/cluster_util.py's small run, three iterations
-    "num_envs": 4,
-    "rollout_length": 200,
-    "episode_length": 200,
-    "learner.minibatches": 4,
-    "env_groups": 2,
-    "steps": 2400,
-}
+# the small run of tests/cluster_util.py, three iterations (the task is the hosts file's)
+SETTINGS = {**{k: v for k, v in SMALL_RUN.items() if k != "task"}, "env_groups": 2, "steps": 2400}
 
 
 @pytest.fixture(scope="module")

@@ -18,20 +18,6 @@ from coordinator.runners import resume_run, start_run
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def small(**over):
-    base = {
-        "transport": "inproc",
-        "task": "halfcheetah_2x3",
-        "num_envs": 4,
-        "rollout_length": 200,
-        "episode_length": 200,
-        "steps": 3 * 800,
-        "learner.minibatches": 4,
-    }
-    base.update(over)
-    return load_config(None, base)
-
-
 def deterministic(rows):
     return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
 
@@ -40,13 +26,13 @@ def params(runner):
     return np.concatenate([lrn.parameters_vector() for lrn in runner.learners])
 
 
-def test_learning_beats_a_broken_learner(tmp_path):
+def test_learning_beats_a_broken_learner(tmp_path, small_run):
     """scal-mappo-l raises the episode reward above the untrained policy's; with actor lr 0
     (a learner that cannot learn) the same margin is not reached."""
 
     def rewards(lr, name):  # the paper profile's σ₀, which the margin was set for
         over = {"learner.actor_lr": lr, "learner.entropy_coef": 0.0, "profile": "paper"}
-        cfg = small(steps=10 * 800, **over)
+        cfg = small_run(steps=10 * 800, **over)
         rows = start_run(cfg, tmp_path / name).run(progress=False)
         return np.array([r["episode_reward"] for r in rows])
 
@@ -58,13 +44,13 @@ def test_learning_beats_a_broken_learner(tmp_path):
     assert broken[-3:].mean() < untrained + margin
 
 
-def test_same_seed_same_numbers(tmp_path):
-    a = start_run(small(steps=1600), tmp_path / "a")
-    b = start_run(small(steps=1600), tmp_path / "b")
+def test_same_seed_same_numbers(tmp_path, small_run):
+    a = start_run(small_run(steps=1600), tmp_path / "a")
+    b = start_run(small_run(steps=1600), tmp_path / "b")
     ra, rb = a.run(progress=False), b.run(progress=False)
     assert deterministic(ra) == deterministic(rb)
     assert params(a).tobytes() == params(b).tobytes()
-    c = start_run(small(steps=1600, seed=1), tmp_path / "c")
+    c = start_run(small_run(steps=1600, seed=1), tmp_path / "c")
     c.run(progress=False)
     assert params(c).tobytes() != params(a).tobytes()
 
@@ -117,8 +103,8 @@ def test_resume_continues_exactly(tmp_path):
         assert la["lagrange"] == lb["lagrange"]
 
 
-def test_run_directory_contents(tmp_path):
-    runner = start_run(small(steps=800), tmp_path / "run")
+def test_run_directory_contents(tmp_path, small_run):
+    runner = start_run(small_run(steps=800), tmp_path / "run")
     runner.run(progress=False)
     run = tmp_path / "run"
     for name in ("config.toml", "metrics.csv", "checkpoint.pt", "curves.png", "logs/trainer.log"):
@@ -163,21 +149,21 @@ def test_run_directory_contents(tmp_path):
     assert load_config(run / "config.toml") == runner.cfg
 
 
-def test_kappa_sets_input_sizes(tmp_path):
-    cfg = small(task="manyagent_ant_6x1", rollout_length=10, steps=40, kappa=1)
+def test_kappa_sets_input_sizes(tmp_path, small_run):
+    cfg = small_run(task="manyagent_ant_6x1", rollout_length=10, steps=40, kappa=1)
     runner = start_run(cfg, tmp_path / "k1")
     dims = runner.envs[0].state_dims
     for i, lrn in enumerate(runner.learners):
         hood = [j for j in (i - 1, i, i + 1) if 0 <= j < 6]
         assert lrn.obs_dim == sum(dims[j] for j in hood)
     mappo = start_run(
-        small(task="manyagent_ant_6x1", rollout_length=10, steps=40, preset="mappo-l"),
+        small_run(task="manyagent_ant_6x1", rollout_length=10, steps=40, preset="mappo-l"),
         tmp_path / "mappo",
     )
     assert mappo.kappa == 5
     assert all(lrn.obs_dim == sum(dims) for lrn in mappo.learners)
     ippo = start_run(
-        small(task="manyagent_ant_6x1", rollout_length=10, steps=40, preset="ippo"),
+        small_run(task="manyagent_ant_6x1", rollout_length=10, steps=40, preset="ippo"),
         tmp_path / "ippo",
     )
     assert [lrn.obs_dim for lrn in ippo.learners] == dims
@@ -200,19 +186,19 @@ def test_kappa_sets_input_sizes(tmp_path):
         ({"nonsense": 1}, "unknown setting 'nonsense'"),
     ],
 )
-def test_bad_config_is_a_clear_error(over, match):
+def test_bad_config_is_a_clear_error(over, match, small_run):
     with pytest.raises(Exception, match=match):
-        small(**over)
+        small_run(**over)
 
 
-def test_resume_errors_and_no_overwrite(tmp_path):
+def test_resume_errors_and_no_overwrite(tmp_path, small_run):
     with pytest.raises(ConfigError, match="cannot resume .*no config.toml"):
         resume_run(tmp_path / "missing")
     run = tmp_path / "run"
-    start_run(small(steps=800), run).run(progress=False)
+    start_run(small_run(steps=800), run).run(progress=False)
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     with pytest.raises(ConfigError, match="already holds files; continue it with"):
-        start_run(small(steps=800), run)
+        start_run(small_run(steps=800), run)
     assert before == {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     out = subprocess.run(
         [
@@ -275,16 +261,16 @@ def test_tight_cost_limit_lagrangian_keeps_cost_down(tmp_path):
     assert r["final_cost_with"] < 0.5 * r["final_cost_without"], r
 
 
-def test_config_records_the_update_rule_that_ran(tmp_path):
-    happo = small(preset="happo")
+def test_config_records_the_update_rule_that_ran(tmp_path, small_run):
+    happo = small_run(preset="happo")
     assert happo.learner.update == "ppo" and 'update = "ppo"' in happo.to_toml()
-    assert small(preset="mappo-l").learner.update == "ppo-lag"
+    assert small_run(preset="mappo-l").learner.update == "ppo-lag"
     assert config_from_toml(happo.to_toml()) == happo
 
 
-def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path):
+def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path, small_run):
     run = tmp_path / "run"
-    start_run(small(steps=800), run).run(progress=False)
+    start_run(small_run(steps=800), run).run(progress=False)
     out = subprocess.run(
         [sys.executable, "-m", "coordinator.cli", "train", "--resume", str(run)]
         + ["--transport", "zenoh"],
@@ -298,8 +284,8 @@ def test_resume_refuses_a_new_transport_and_takes_a_new_endpoint(tmp_path):
     assert resumed.cfg.endpoint == "tcp/127.0.0.1:7999" and resumed.cfg.steps == 1600
 
 
-def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch):
-    default, paper = small(), small(profile="paper")
+def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch, small_run):
+    default, paper = small_run(), small_run(profile="paper")
     assert default.profile == "default" and default.learner.lagrange.rule == "pid"
     assert (default.learner.lagrange.ki, default.learner.lagrange.fall_scale) == (0.1, 0.25)
     assert default.learner.lagrange.episode_cost == "window"
@@ -307,7 +293,7 @@ def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch):
     assert paper.learner.actor_lr == 9e-5 and default.learner.actor_lr == 5e-4
     assert (paper.learner.std_y_coef, default.learner.std_y_coef) == (0.5, 0.3)
     # a rule's own settings follow the rule chosen: adam gets its step, not pid's clip
-    made = small(**{"learner.lagrange.rule": "adam"})
+    made = small_run(**{"learner.lagrange.rule": "adam"})
     adam = made.learner.lagrange
     assert (adam.rule, adam.lr, adam.episode_cost) == ("adam", 0.14, "window")
     assert (adam.error_clip, adam.fall_scale, adam.ki) == (0.0, 1.0, 0.01)
@@ -322,8 +308,8 @@ def test_profiles_set_the_learner_beneath_file_and_flags(monkeypatch):
     assert load_config(None, bare).rollout_length == 1000  # the default profile's
     monkeypatch.setitem(PROFILES, "short", {"rollout_length": 250})
     assert load_config(None, {**bare, "profile": "short"}).rollout_length == 250
-    assert small(profile="short").rollout_length == 200  # given: the profile's stays beneath
+    assert small_run(profile="short").rollout_length == 200  # given: the profile's stays beneath
     assert config_from_toml(default.to_toml()) == default
     assert config_from_toml(paper.to_toml()) == paper
     with pytest.raises(ConfigError, match="unknown profile 'fast'; choose one of paper, default"):
-        small(profile="fast")
+        small_run(profile="fast")
