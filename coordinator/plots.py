@@ -48,7 +48,10 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
             raise ConfigError(f"{d} is not a run directory with metrics (config.toml, metrics.csv)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(13, 4.5))
+    # where the tasks have positions, a third panel: how far the walk gets per episode
+    located = all("episode_end_x" in (RunDir(d).read_metrics() or [{}])[0] for d in dirs)
+    fig, axes = plt.subplots(1, 3 if located else 2, figsize=(19 if located else 13, 4.5))
+    ax_r, ax_c = axes[:2]
     # one colour per setting, one line style per seed
     settings = [run_setting(d) for d in dirs]
     colours = {name: f"C{k % 10}" for k, name in enumerate(dict.fromkeys(n for n, _ in settings))}
@@ -65,13 +68,19 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
         }
         for ax, col in ((ax_r, "episode_reward"), (ax_c, "episode_cost_mean")):
             ax.plot(*episode_curve(rows, col, window), **style)
+        if located:
+            axes[2].plot(*episode_curve(rows, "episode_end_x", window), **style)
     for limit in sorted({load_run_config(d)[0].learner.cost_limit for d in dirs}):
         ax_c.axhline(
             limit, color="black", linestyle=":", linewidth=1, label=f"cost limit {limit:g}"
         )
     ax_r.set(title="episode reward (the latest episode of each copy)", xlabel="env steps")
     ax_c.set(title="episode cost (mean over agents, same episodes)", xlabel="env steps")
-    ax_c.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))
+    if located:
+        axes[2].set(title="torso_0's x at the episodes' end (m)", xlabel="env steps")
+    handles, labels = ax_c.get_legend_handles_labels()
+    place = {"loc": "center left", "bbox_to_anchor": (1.02, 0.5)}
+    axes[-1].legend(handles, labels, fontsize="small", **place)
     fig.tight_layout()
     written = [out / CURVES]
     fig.savefig(written[0], dpi=100)

@@ -237,14 +237,19 @@ class RunDir:
 
     def plot(self, window: int = 1, cost_limit: float | None = None) -> Path:
         """curves.png: reward and per-agent cost, each point pooled over ``window`` rows
-        (one episode length; see ``episode_curve``), with the cost limit as a line."""
+        (one episode length; see ``episode_curve``), with the cost limit as a line; where
+        the task has positions, a third panel: where along x the cost fell, per rollout."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
         rows = self.read_metrics()
-        fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4))
+        where = [k for k in (rows[0] if rows else {}) if k.startswith("cost_at_x")]
+        fig, axes = plt.subplots(1, 3 if where else 2, figsize=(16 if where else 11, 4))
+        ax_r, ax_c = axes[:2]
+        if where:
+            _plot_cost_along_x(axes[2], rows, where)
         ax_r.plot(*episode_curve(rows, "episode_reward", window), marker="o")
         ax_r.set(title="episode reward (the latest episode of each copy)", xlabel="env steps")
         cost_cols = [k for k in (rows[0] if rows else {}) if k.startswith("episode_cost.")]
@@ -260,3 +265,27 @@ class RunDir:
         fig.savefig(out, dpi=100)
         plt.close(fig)
         return out
+
+
+def _plot_cost_along_x(ax, rows: list[dict], columns: list[str]) -> None:
+    """Each rollout's cost per step, stacked by the x bin of torso_0 it fell in, and the x
+    where episodes ended (right axis): a surge shows where the walk was when it came."""
+    steps = [int(r["env_steps"]) for r in rows]
+    stacks = [[float(r[c]) for r in rows] for c in columns]
+    labels = [c.removeprefix("cost_at_x").replace("plus", "+") for c in columns]
+    ax.stackplot(steps, stacks, labels=[f"x {b}" for b in labels])
+    ax.set(title="cost per step by torso_0's x (5 m bins)", xlabel="env steps")
+    ax.legend(fontsize="x-small", loc="upper left", ncol=2)
+    ends = [(s, _number(r.get("episode_end_x"))) for s, r in zip(steps, rows)]
+    ends = [(s, x) for s, x in ends if math.isfinite(x)]
+    if ends:
+        end = ax.twinx()
+        end.plot(*zip(*ends), color="black", linewidth=1)
+        end.set_ylabel("x at episode end (m)")
+
+
+def _number(value) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
