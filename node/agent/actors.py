@@ -205,8 +205,8 @@ class CategoricalActor(nn.Module):
         """V [k, P] ↦ F V, as GaussianActor's; the KL's Hessian in the logits is
         diag(p) − ppᵀ."""
         jacobian = PlanJacobian(self._plan, obs)
-        p = torch.softmax(jacobian.output, dim=-1) / len(obs)
         probs = torch.softmax(jacobian.output, dim=-1)
+        p = probs / len(obs)  # the mean over the batch's states
 
         def product(v: torch.Tensor) -> torch.Tensor:
             u = jacobian.jvp(v)
