@@ -20,16 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from bench.physics import machine
+from bench.train_run import train
 from coordinator.presets import PRESETS
-from coordinator.rundir import RunDir
 
 PHASES = ("rollout_s", "actor_update_s", "critic_update_s", "wall_time_s")
 
@@ -42,16 +40,9 @@ def run(args: argparse.Namespace, task: str, stack: bool, root: Path) -> list:
     if args.agents_per_process:
         extra += ["--set", f"agents_per_process={args.agents_per_process}"]
     steps = 16 * rollout * args.iterations
-    cmd = [
-        sys.executable, "-m", "coordinator.cli", "train", "--task", task, "--preset", args.preset,
-        *extra, "--rollout-length", str(rollout), "--steps", str(steps),
-        "--transport", args.transport, "--run-dir", str(run_dir), "--no-progress",
-        "--set", f"stack_agents={'true' if stack else 'false'}",
-    ]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True)
-    if done.returncode:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
-    return RunDir(run_dir).read_metrics()
+    cli = ["--task", task, "--preset", args.preset, *extra, "--rollout-length", str(rollout)]
+    cli += ["--steps", str(steps), "--transport", args.transport]
+    return train(run_dir, [*cli, "--set", f"stack_agents={'true' if stack else 'false'}"])
 
 
 def summarise(task: str, alone: list[dict], stacked: list[dict], steps: int) -> dict:

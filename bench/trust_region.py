@@ -16,32 +16,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from bench.physics import machine
-from coordinator.rundir import RunDir
+from bench.train_run import train
 
 PHASES = ("rollout_s", "actor_update_s", "critic_update_s", "wall_time_s")
 ENVS, ROLLOUT = 16, 1000  # the default profile's rollouts
 
 
 def run(task: str, preset: str, iterations: int, run_dir: Path, code: Path | None) -> list:
-    cmd = [
-        sys.executable, "-m", "coordinator.cli", "train", "--task", task, "--preset", preset,
-        "--steps", str(ENVS * ROLLOUT * iterations), "--transport", "inproc",
-        "--run-dir", str(run_dir), "--no-progress",
-    ]  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": str(code)} if code else None
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=code, env=env)
-    if done.returncode:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
-    return RunDir(run_dir).read_metrics()
+    args = ["--task", task, "--preset", preset, "--steps", str(ENVS * ROLLOUT * iterations)]
+    return train(run_dir, [*args, "--transport", "inproc"], code)
 
 
 def phases(rows: list[dict]) -> dict:

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from node.agent.backprop import PlanTape
 from node.agent.config import LearnerConfig
 from node.rules.fisher import PlanJacobian
 from node.rules.registry import RULES
@@ -112,8 +113,8 @@ class GaussianActor(nn.Module):
         """Entropy of the Gaussian (the same for every state)."""
         return gaussian_entropy(self.log_std())
 
-    def log_prob_and_entropy(self, obs: torch.Tensor, actions: torch.Tensor):
-        return self.log_prob(obs, actions), self.entropy(obs)
+    def tape(self, obs: torch.Tensor, actions: torch.Tensor) -> GaussianTape:
+        return GaussianTape(self, obs, actions)
 
     @torch.no_grad()
     def snapshot(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -184,11 +185,8 @@ class CategoricalActor(nn.Module):
         log_p = torch.log_softmax(run_plan(self._plan, obs), dim=-1)
         return -(log_p.exp() * log_p).sum(-1).mean()
 
-    def log_prob_and_entropy(self, obs: torch.Tensor, actions: torch.Tensor):
-        """``log_prob`` and ``entropy`` from one forward pass (a PPO minibatch needs both)."""
-        log_p = torch.log_softmax(run_plan(self._plan, obs), dim=-1)
-        entropy = -(log_p.exp() * log_p).sum(-1).mean()
-        return log_p.gather(-1, actions.long()).squeeze(-1), entropy
+    def tape(self, obs: torch.Tensor, actions: torch.Tensor) -> CategoricalTape:
+        return CategoricalTape(self, obs, actions)
 
     @torch.no_grad()
     def snapshot(self, obs: torch.Tensor) -> torch.Tensor:
@@ -213,6 +211,52 @@ class CategoricalActor(nn.Module):
             return jacobian.vjp(p * u - p * (probs * u).sum(-1, keepdim=True))
 
         return product
+
+
+class GaussianTape:
+    """The policy at a minibatch: ``logp`` [n] of its actions, the ``entropy``, and the
+    gradient in ``parameters()`` (σ's parameter first) of a loss whose derivatives in them
+    are given."""
+
+    @torch.no_grad()
+    def __init__(self, actor: GaussianActor, obs: torch.Tensor, actions: torch.Tensor):
+        self.net = PlanTape(actor._plan, obs)
+        log_std = actor.log_std()
+        self.inv_std = torch.exp(-log_std)
+        self.z = (actions - self.net.output) * self.inv_std
+        self.logp = (-0.5 * self.z.square() - log_std).sum(-1) - _HALF_LOG_2PI * actions.shape[-1]
+        self.entropy = gaussian_entropy(log_std)
+        self.dlog_std = (1 - torch.sigmoid(actor.std_param / actor.x_coef)) / actor.x_coef
+
+    @torch.no_grad()
+    def gradient(self, d_logp: torch.Tensor, d_entropy: float) -> list[torch.Tensor]:
+        """∂L/∂θ for ∂L/∂logp = ``d_logp`` per sample and ∂L/∂entropy = ``d_entropy``."""
+        d = d_logp[:, None]
+        d_log_std = (d * (self.z.square() - 1)).sum(0) + d_entropy
+        return [d_log_std * self.dlog_std, *self.net.gradient(d * self.z * self.inv_std)]
+
+
+class CategoricalTape:
+    """As ``GaussianTape``, for the softmax policy; its entropy is the minibatch's mean."""
+
+    @torch.no_grad()
+    def __init__(self, actor: CategoricalActor, obs: torch.Tensor, actions: torch.Tensor):
+        self.net = PlanTape(actor._plan, obs)
+        self.log_p = torch.log_softmax(self.net.output, dim=-1)
+        self.p = self.log_p.exp()
+        self.per_state_entropy = -(self.p * self.log_p).sum(-1)
+        self.entropy = self.per_state_entropy.mean()
+        self.actions = actions.long()
+        self.logp = self.log_p.gather(-1, self.actions).squeeze(-1)
+
+    @torch.no_grad()
+    def gradient(self, d_logp: torch.Tensor, d_entropy: float) -> list[torch.Tensor]:
+        """∂L/∂θ for ∂L/∂logp = ``d_logp`` per sample and ∂L/∂entropy = ``d_entropy``:
+        ∂logp/∂z = onehot(a) − p and ∂H/∂z = −p (log p + H) per state, H averaged."""
+        entropy_part = (d_entropy / len(self.logp)) * (self.log_p + self.per_state_entropy[:, None])
+        d_logits = -self.p * (d_logp[:, None] + entropy_part)
+        d_logits.scatter_add_(1, self.actions, d_logp[:, None])
+        return self.net.gradient(d_logits)
 
 
 Actor = GaussianActor | CategoricalActor

@@ -38,9 +38,43 @@ def adam(params: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
 
 
 def step(optimiser: torch.optim.Adam) -> None:
-    """``optimiser.step()`` without importing the compiler stack."""
+    """``optimiser.step()`` without importing the compiler stack. Once every parameter has
+    its Adam state, the fused kernel is called as Adam's own step calls it, without the
+    per-step regrouping of the state (a tenth of a small actor's minibatch step)."""
     with torch.no_grad():
-        _ADAM_STEP(optimiser)
+        direct = _direct_step_arguments(optimiser)
+        if direct is None:
+            _ADAM_STEP(optimiser)
+            return
+        params, grads, exp_avgs, exp_avg_sqs, steps, group = direct
+        beta1, beta2 = group["betas"]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params, grads, exp_avgs, exp_avg_sqs, [], steps,
+            amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2,
+            weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
+            grad_scale=None, found_inf=None,
+        )  # fmt: skip
+
+
+def _direct_step_arguments(optimiser: torch.optim.Adam) -> tuple | None:
+    """The fused kernel's lists, or None where Adam's own step must run (a first step, a
+    parameter without a gradient, an option the direct call does not take)."""
+    if len(optimiser.param_groups) != 1:
+        return None
+    group = optimiser.param_groups[0]
+    if not group["fused"] or group["amsgrad"] or group["maximize"] or group["differentiable"]:
+        return None
+    if group.get("decoupled_weight_decay") or isinstance(group["lr"], torch.Tensor):
+        return None
+    params, state = group["params"], optimiser.state
+    grads = [p.grad for p in params]
+    if any(g is None for g in grads) or any(p not in state for p in params):
+        return None
+    states = [state[p] for p in params]
+    exp_avgs = [s["exp_avg"] for s in states]
+    exp_avg_sqs = [s["exp_avg_sq"] for s in states]
+    return params, grads, exp_avgs, exp_avg_sqs, [s["step"] for s in states], group
 
 
 def clip_grad_norm(parameters: Iterable[torch.nn.Parameter], max_norm: float) -> None:
@@ -54,3 +88,11 @@ def clip_grad_norm(parameters: Iterable[torch.nn.Parameter], max_norm: float) ->
     with torch.no_grad():
         total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
         torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+
+
+def set_gradients(parameters: list[torch.nn.Parameter], grads: list[torch.Tensor]) -> None:
+    """Give each parameter its gradient (computed by hand: node/agent/backprop.py)."""
+    if len(parameters) != len(grads):
+        raise ValueError(f"{len(grads)} gradients for {len(parameters)} parameters")
+    for p, g in zip(parameters, grads):
+        p.grad = g

@@ -36,6 +36,7 @@ class Lagrangian:
     value: float = 0.78
 
     adaptive: ClassVar[bool] = False  # (A − λA_c)/(1 + λ) rather than A − λA_c
+    steps_per_minibatch: ClassVar[bool] = False  # whether minibatch_step moves λ
     _STATE: ClassVar[tuple[str, ...]] = ("value",)
 
     def minibatch_step(self, episode_cost: float, limit: float, ratio_cost_adv: float) -> None:
@@ -57,6 +58,8 @@ class Lagrangian:
 class MappoLLambda(Lagrangian):
     lr: float = 1e-7
     gamma: float = 0.99
+
+    steps_per_minibatch: ClassVar[bool] = True
 
     @classmethod
     def of(cls, cfg: LagrangeConfig, gamma: float) -> MappoLLambda:

@@ -28,6 +28,17 @@ def clipped_surrogate(
     return factor * torch.min(unclipped, clipped)
 
 
+def clipped_surrogate_slope(
+    ratio: torch.Tensor, advantage: torch.Tensor, factor: torch.Tensor, clip: float
+) -> torch.Tensor:
+    """``clipped_surrogate``'s derivative in the ratio, per sample: M·A where the unclipped
+    term is the smaller (or the two are equal), 0 where the clip holds it. At a tie
+    autograd splits the gradient between the two terms, and they sum to M·A again."""
+    unclipped = ratio * advantage
+    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantage
+    return factor * advantage * (unclipped <= clipped)
+
+
 def compound_factor(ratios: list[np.ndarray]) -> np.ndarray | None:
     """The sequential factor M after the given predecessors: the product of their per-sample
     ratios; None (M = 1) when there are none."""
@@ -132,18 +143,20 @@ class PPOClip:
         params = list(actor.parameters())
         stats = []
         for idx in minibatches:
-            logp, entropy = actor.log_prob_and_entropy(batch.obs[idx], batch.actions[idx])
-            ratio = torch.exp(logp - batch.logp[idx])
-            advantage = self.advantage(adv_r[idx], adv_c[idx], lagrange)
-            surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
-            loss = -surrogate - cfg.entropy_coef * entropy
-            optimiser.zero_grad()
-            loss.backward()
+            with torch.no_grad():
+                policy = actor.tape(batch.obs[idx], batch.actions[idx])
+                ratio = torch.exp(policy.logp - batch.logp[idx])
+                advantage = self.advantage(adv_r[idx], adv_c[idx], lagrange)
+                surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
+                loss = -surrogate - cfg.entropy_coef * policy.entropy
+                slope = clipped_surrogate_slope(ratio, advantage, m[idx], cfg.clip)
+                d_logp = slope * ratio * (-1.0 / len(ratio))
+                optim.set_gradients(params, policy.gradient(d_logp, -cfg.entropy_coef))
             optim.clip_grad_norm(params, cfg.max_grad_norm)
             optim.step(optimiser)
             self.after_minibatch(batch, ratio, adv_c[idx], lagrange)
-            kl = (batch.logp[idx] - logp.detach()).mean()
-            stats.append(torch.stack([loss.detach(), entropy.detach(), kl]))
+            kl = (batch.logp[idx] - policy.logp).mean()
+            stats.append(torch.stack([loss, policy.entropy, kl]))
         with torch.no_grad():
             logp = actor.log_prob(batch.obs, batch.actions)
             new_ratio = torch.exp(logp - batch.logp).numpy().astype(np.float64)
@@ -168,7 +181,9 @@ class PPOLagrangian(PPOClip):
     def after_minibatch(
         self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: Lagrangian
     ) -> None:
-        ratio_cost = float((ratio.detach() * cost).mean())
+        if not lagrange.steps_per_minibatch:
+            return
+        ratio_cost = float((ratio * cost).mean())
         lagrange.minibatch_step(batch.episode_cost, self.cfg.cost_limit, ratio_cost)
 
     def before_epochs(self, batch: Batch, lagrange: Lagrangian) -> None:
