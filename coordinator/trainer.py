@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -198,6 +199,7 @@ class InprocRunner(BaseRunner):
         simultaneous = cfg.preset_spec.simultaneous
         self.actor_stacks = self._stacks(stacks_actor_updates) if simultaneous else []
         self.acting: list[StackedActing] = []
+        self._critic_thread = ThreadPoolExecutor(1, thread_name_prefix="critics")
 
     def _stacks(self, shared) -> list[list[int]]:
         """The stacks the cluster would form: by shape within each node process of
@@ -213,6 +215,11 @@ class InprocRunner(BaseRunner):
         for members, acting in zip(self.acting_stacks, self.acting):
             acted.update(zip(members, acting.act([inputs[i] for i in members])))
         return [acted.get(i) or lrn.act(x) for i, (lrn, x) in enumerate(zip(self.learners, inputs))]
+
+    def _timed_critic_updates(self) -> tuple[dict[int, dict], float]:
+        torch.set_num_threads(self.cfg.torch_threads)  # the thread's own setting, as the main's
+        start = time.perf_counter()
+        return self._update_critics(), time.perf_counter() - start
 
     def _update_critics(self) -> dict[int, dict]:
         stats: dict[int, dict] = {}
@@ -277,6 +284,9 @@ class InprocRunner(BaseRunner):
         sequential = self.cfg.preset_spec.sequential
         ratios: dict[int, np.ndarray] = {}
         start = time.perf_counter()
+        # the critics learn from this rollout's returns alone, so they train on a thread of
+        # their own beside the actors (as a node process's do between its messages)
+        critics = self._critic_thread.submit(self._timed_critic_updates)
         for members in self.actor_stacks:
             group = [self.learners[i] for i in members]
             for i, (_, actor_stats) in zip(members, update_actors_stacked(group)):
@@ -288,13 +298,14 @@ class InprocRunner(BaseRunner):
             ratios[i] = ratio
             per_agent[i].update(actor_stats)
         actors_done = time.perf_counter()
-        for i, critic_stats in self._update_critics().items():
-            per_agent[i].update(critic_stats)
+        critic_stats, critic_seconds = critics.result()
+        for i, stats in critic_stats.items():
+            per_agent[i].update(stats)
         for lrn in self.learners:
             lrn.finish_iteration()
         timing = {
             "actor_update_s": round(actors_done - start, 4),
-            "critic_update_s": round(time.perf_counter() - actors_done, 4),
+            "critic_update_s": round(critic_seconds, 4),
         }
         return {**train_stats(order, per_agent), **timing}
 

@@ -19,24 +19,29 @@ from node.agent.gae import normalize_advantages
 from node.rules.lagrange import Lagrangian
 
 
+def _clip_terms(
+    ratio: torch.Tensor, advantage: torch.Tensor, clip: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    return ratio * advantage, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantage
+
+
 def clipped_surrogate(
     ratio: torch.Tensor, advantage: torch.Tensor, factor: torch.Tensor, clip: float
 ) -> torch.Tensor:
     """Per-sample Scal-MAPPO-L objective M · min(r A, clip(r, 1±ε) A), to be maximised."""
-    unclipped = ratio * advantage
-    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantage
+    unclipped, clipped = _clip_terms(ratio, advantage, clip)
     return factor * torch.min(unclipped, clipped)
 
 
-def clipped_surrogate_slope(
+def clipped_surrogate_and_slope(
     ratio: torch.Tensor, advantage: torch.Tensor, factor: torch.Tensor, clip: float
-) -> torch.Tensor:
-    """``clipped_surrogate``'s derivative in the ratio, per sample: M·A where the unclipped
-    term is the smaller (or the two are equal), 0 where the clip holds it. At a tie
-    autograd splits the gradient between the two terms, and they sum to M·A again."""
-    unclipped = ratio * advantage
-    clipped = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantage
-    return factor * advantage * (unclipped <= clipped)
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``clipped_surrogate`` and its derivative in the ratio, per sample: M·A where the
+    unclipped term is the smaller (or the two are equal), 0 where the clip holds it. At a
+    tie autograd splits the gradient between the two terms, and they sum to M·A again."""
+    unclipped, clipped = _clip_terms(ratio, advantage, clip)
+    objective = factor * torch.min(unclipped, clipped)
+    return objective, factor * advantage * (unclipped <= clipped)
 
 
 def compound_factor(ratios: list[np.ndarray]) -> np.ndarray | None:
@@ -141,15 +146,19 @@ class PPOClip:
         self.before_epochs(batch, lagrange)
         m, adv_r, adv_c = self.weights(batch, factor)
         params = list(actor.parameters())
+        # λ holds still over the epochs unless the rule steps it per minibatch
+        fixed = None if lagrange.steps_per_minibatch else self.advantage(adv_r, adv_c, lagrange)
         stats = []
         for idx in minibatches:
             with torch.no_grad():
                 policy = actor.tape(batch.obs[idx], batch.actions[idx])
                 ratio = torch.exp(policy.logp - batch.logp[idx])
-                advantage = self.advantage(adv_r[idx], adv_c[idx], lagrange)
-                surrogate = clipped_surrogate(ratio, advantage, m[idx], cfg.clip).mean()
-                loss = -surrogate - cfg.entropy_coef * policy.entropy
-                slope = clipped_surrogate_slope(ratio, advantage, m[idx], cfg.clip)
+                if fixed is None:
+                    advantage = self.advantage(adv_r[idx], adv_c[idx], lagrange)
+                else:
+                    advantage = fixed[idx]
+                objective, slope = clipped_surrogate_and_slope(ratio, advantage, m[idx], cfg.clip)
+                loss = -objective.mean() - cfg.entropy_coef * policy.entropy
                 d_logp = slope * ratio * (-1.0 / len(ratio))
                 optim.set_gradients(params, policy.gradient(d_logp, -cfg.entropy_coef))
             optim.clip_grad_norm(params, cfg.max_grad_norm)
@@ -182,7 +191,7 @@ class PPOLagrangian(PPOClip):
         self, batch: Batch, ratio: torch.Tensor, cost: torch.Tensor, lagrange: Lagrangian
     ) -> None:
         if not lagrange.steps_per_minibatch:
-            return
+            return  # the adaptive rules step λ once, before the epochs
         ratio_cost = float((ratio * cost).mean())
         lagrange.minibatch_step(batch.episode_cost, self.cfg.cost_limit, ratio_cost)
 
