@@ -282,7 +282,6 @@ class InprocRunner(BaseRunner):
             return train_stats(order, per_agent)
         per_agent: dict[int, dict] = {i: {} for i in range(len(self.learners))}
         sequential = self.cfg.preset_spec.sequential
-        ratios: dict[int, np.ndarray] = {}
         start = time.perf_counter()
         # the critics learn from this rollout's returns alone, so they train on a thread of
         # their own beside the actors (as a node process's do between its messages)
@@ -292,10 +291,11 @@ class InprocRunner(BaseRunner):
             for i, (_, actor_stats) in zip(members, update_actors_stacked(group)):
                 per_agent[i].update(actor_stats)
         stacked = {i for members in self.actor_stacks for i in members}
+        factor = None  # M: the product of the ratios of the agents updated so far
         for i in (i for i in order if i not in stacked):
-            factor = compound_factor(list(ratios.values())) if sequential else None
             ratio, actor_stats = self.learners[i].update_actor(factor)
-            ratios[i] = ratio
+            if sequential:  # as each node passes it on in the token
+                factor = compound_factor([f for f in (factor, ratio) if f is not None])
             per_agent[i].update(actor_stats)
         actors_done = time.perf_counter()
         critic_stats, critic_seconds = critics.result()
