@@ -4,7 +4,7 @@ A PPO minibatch step on the reference network is a few dozen ops on tensors of a
 dozen rows, so autograd's bookkeeping (recording the graph in the forward pass, then the
 engine's scheduling in the backward) is most of its cost. ``PlanTape`` runs the forward
 pass of an inference plan with the fused kernels torch's own backward uses
-(``native_layer_norm`` and its backward, ``addmm``, ``threshold_backward``), keeps what
+(``native_layer_norm`` and its backward, ``mm``, ``threshold_backward``), keeps what
 their backward needs, and applies the transposed Jacobian to the loss's gradient in the
 output. The gradients are autograd's to float32 rounding (tests/test_backprop.py), not bit
 for bit: autograd sums some terms in another order.
@@ -34,7 +34,7 @@ class PlanTape:
             if fn is F.linear:
                 weight, bias = args
                 self.layers.append(("linear", x, weight))
-                x = torch.addmm(bias, x, weight.t())
+                x = F.linear(x, weight, bias)
             elif fn is F.layer_norm:
                 shape, weight, bias, eps = args
                 y, mean, rstd = _aten.native_layer_norm(x, shape, weight, bias, eps)
