@@ -225,3 +225,18 @@ def test_the_stacking_bench_runs_and_reports_both(tmp_path):
     (task,) = json.loads(out.read_text())["tasks"]
     assert task["task"] == "wireless_2x3" and task["first_reward_equal"]
     assert task["alone"]["wall_time_s"] > 0 and task["stacked"]["critic_update_s"] > 0
+
+
+def test_the_scale_bench_reports_agent_steps_beside_its_calibration(tmp_path):
+    import json
+
+    from bench.scale import main
+
+    out = tmp_path / "scale.json"
+    main(["--tasks", "wireless_2x2", "wireless_2x3", "--transports", "inproc", "--json", str(out)])
+    result = json.loads(out.read_text())
+    small, large = result["rows"]
+    assert (small["agents"], large["agents"]) == (4, 6)
+    assert small["over_smallest_task"] == 1.0 and large["over_smallest_task"] > 0
+    assert large["agent_steps_per_s"] == large["env_steps_per_s"] * 6
+    assert all(c > 0 for c in result["calibration_steps_per_s"])
