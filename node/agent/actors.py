@@ -152,8 +152,12 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
 
 
 def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    z = (x - mean) * torch.exp(-log_std)
-    return (-0.5 * z.square() - log_std).sum(-1) - _HALF_LOG_2PI * x.shape[-1]
+    return _log_prob_of_z((x - mean) * torch.exp(-log_std), log_std)
+
+
+def _log_prob_of_z(z: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """A diagonal Gaussian's log-density at the standardised point z = (x − μ)/σ."""
+    return (-0.5 * z.square() - log_std).sum(-1) - _HALF_LOG_2PI * z.shape[-1]
 
 
 class CategoricalActor(nn.Module):
@@ -224,7 +228,7 @@ class GaussianTape:
         log_std = actor.log_std()
         self.inv_std = torch.exp(-log_std)
         self.z = (actions - self.net.output) * self.inv_std
-        self.logp = (-0.5 * self.z.square() - log_std).sum(-1) - _HALF_LOG_2PI * actions.shape[-1]
+        self.logp = _log_prob_of_z(self.z, log_std)
         self.entropy = gaussian_entropy(log_std)
         self.dlog_std = (1 - torch.sigmoid(actor.std_param / actor.x_coef)) / actor.x_coef
 
