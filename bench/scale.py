@@ -7,8 +7,10 @@ beside a calibration loop that says how fast this host is.
 
 Every run is ``safehop train --preset scal-mappo-l --kappa 1 --rollout-length 48`` (16
 copies, so an iteration is 768 env steps, each a step of every agent), in a fresh
-interpreter, one after the other: in-process with its agents stacked, on the cluster with
-the default hosting (each node process stacks the agents it hosts). The first iteration
+interpreter, one after the other, with ``stack_agents = true``: in-process the trainer
+stacks its agents by shape, on the cluster each node process of the default hosting stacks
+the agents it hosts (``--unstacked-cluster`` runs the cluster one agent at a time, the
+default of ``stack_agents``, as a further row). The first iteration
 includes the learners' construction and is left out; a row's speed is the mean of the
 rest. Agent-steps/s = env-steps/s × agents; the scaling ratio is a row's agent-steps/s
 over the smallest task's on the same code and transport.
@@ -65,20 +67,23 @@ def agents_of(task: str) -> int:
     return int(rows) * int(cols)
 
 
-def run_row(task: str, transport: str, iterations: int, root: Path, code: Path | None) -> dict:
+def run_row(
+    task: str, transport: str, iterations: int, root: Path, code: Path | None, stacked: bool = True
+) -> dict:
     cli = ["--task", task, "--preset", "scal-mappo-l", "--kappa", "1"]
     cli += ["--rollout-length", str(ROLLOUT), "--steps", str(ENVS * ROLLOUT * iterations)]
-    cli += ["--transport", transport]
-    if transport == "inproc":
-        cli += ["--set", "stack_agents=true"]
+    cli += ["--transport", transport, "--set", f"stack_agents={str(stacked).lower()}"]
     label = "code" if code else "this"
-    metrics = train(root / f"{label}-{transport}-{task}", cli, code)
+    metrics = train(
+        root / f"{label}-{transport}-{task}-{'stacked' if stacked else 'one'}", cli, code
+    )
     rest = metrics[1:] or metrics
     seconds = {p: float(np.mean([float(r.get(p) or "nan") for r in rest])) for p in PHASES}
     env_steps_per_s = ENVS * ROLLOUT / seconds["wall_time_s"]
     return {
         "code": label,
         "transport": transport,
+        "stacked": stacked,
         "task": task,
         "agents": agents_of(task),
         "seconds": seconds,
@@ -87,12 +92,24 @@ def run_row(task: str, transport: str, iterations: int, root: Path, code: Path |
     }
 
 
+def variants(transports: list[str], unstacked_cluster: bool) -> list[tuple[str, bool]]:
+    """(transport, stacked) of the rows: every transport stacked, then the cluster one
+    agent at a time where asked."""
+    out = [(t, True) for t in transports]
+    if unstacked_cluster and "zenoh" in transports:
+        out.append(("zenoh", False))
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", nargs="+", default=["wireless_5x5", "wireless_20x20"])
     parser.add_argument("--transports", nargs="+", default=["inproc", "zenoh"])
     parser.add_argument("--iterations", type=int, default=2)
     parser.add_argument("--code", type=Path, help="another checkout to run every row from too")
+    parser.add_argument(
+        "--unstacked-cluster", action="store_true", help="also the cluster one agent at a time"
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     if PRESETS["scal-mappo-l"].kappa is not None:
@@ -102,26 +119,28 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     with tempfile.TemporaryDirectory() as root:
         for code in codes:
-            for transport in args.transports:
+            for transport, stacked in variants(args.transports, args.unstacked_cluster):
                 for task in args.tasks:
-                    rows.append(run_row(task, transport, args.iterations, Path(root), code))
-                    print(json.dumps(rows[-1]), flush=True)
+                    row = run_row(task, transport, args.iterations, Path(root), code, stacked)
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
     after = calibration()
     unit = (before + after) / 2
     smallest = {}
     for r in rows:
-        key = (r["code"], r["transport"])
+        key = (r["code"], r["transport"], r["stacked"])
         smallest.setdefault(key, r)
         r["over_smallest_task"] = r["agent_steps_per_s"] / smallest[key]["agent_steps_per_s"]
         r["agent_steps_per_calibration_step"] = r["agent_steps_per_s"] / unit
     print(f"calibration: {before:.0f} and {after:.0f} steps/s (before and after the rows)")
-    print("code transport task agents s/iter (rollout/actors/critics)", end=" ")
+    print("code transport stacked task agents s/iter (rollout/actors/critics)", end=" ")
     print("env-steps/s agent-steps/s ×smallest")
     for r in rows:
         s = r["seconds"]
         split = f"{s['rollout_s']:.1f}/{s['actor_update_s']:.1f}/{s['critic_update_s']:.1f}"
         print(
-            f"{r['code']} {r['transport']} {r['task']} {r['agents']} {s['wall_time_s']:.1f} "
+            f"{r['code']} {r['transport']} {r['stacked']} {r['task']} {r['agents']} "
+            f"{s['wall_time_s']:.1f} "
             f"({split}) {r['env_steps_per_s']:.1f} {r['agent_steps_per_s']:.0f} "
             f"{r['over_smallest_task']:.2f}"
         )

@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -300,11 +301,17 @@ class _Inbox:
         self.agent = agent
         self.peer_values: dict[tuple[int, str], dict[int, np.ndarray]] = {}
 
-    def _pump(self, deadline: float, what: str, suspects: tuple[str, ...] = ()) -> None:
+    def _until(self, done: Callable[[], bool], timeout: float, stall: Callable[[], Stall]):
+        """Take messages until ``done()``; ``stall()`` (what is missing, made only then) when
+        ``timeout`` passes first. One CPU-split switch per wait, not per message."""
+        deadline = time.monotonic() + timeout
         with self.cpu.on("receive"):
-            self._take(deadline, what, suspects)
+            while not done():
+                if not self._take(deadline):
+                    raise stall()
 
-    def _take(self, deadline: float, what: str, suspects: tuple[str, ...]) -> None:
+    def _take(self, deadline: float) -> bool:
+        """Sort the next message (False when none came by ``deadline``)."""
         item = self.bus.poll()
         while item is None and self.idle():
             item = self.bus.poll()
@@ -312,7 +319,7 @@ class _Inbox:
             try:
                 item = self.bus.recv(max(0.0, deadline - time.monotonic()))
             except TimeoutError:
-                raise Stall(f"node: waited too long for {what}", suspects) from None
+                return False
         kind, peer, msg = item
         if kind == "state" and int(peer) in self.hood:
             key = (msg.get("seq"), msg.get("group"))
@@ -326,20 +333,24 @@ class _Inbox:
             raise SystemExit("node: stopped by the coordinator")
         elif kind == "ctl" and peer == "rewind" and msg.get("epoch", -1) > self.bus.epoch:
             raise rewind_from(msg)
+        return True
 
     def states(self, seq: int, group: int, timeout: float) -> dict[int, dict]:
-        deadline = time.monotonic() + timeout
-        key = (seq, group)
-        while len(self.pending.get(key, {})) < len(self.hood):
+        key, need = (seq, group), len(self.hood)
+
+        def stall() -> Stall:
             missing = sorted(self.hood - set(self.pending.get(key, {})))
             what = f"step {seq} (env group {group}) states of agents {missing}"
-            self._pump(deadline, what, (f"{SIMULATOR}/0",))
+            return Stall(f"node: waited too long for {what}", (f"{SIMULATOR}/0",))
+
+        self._until(lambda: len(self.pending.get(key, ())) >= need, timeout, stall)
         return self.pending.pop(key)
 
     def token(self, iteration: int, timeout: float) -> dict:
-        deadline = time.monotonic() + timeout
-        while iteration not in self.tokens:
-            self._pump(deadline, f"the update token of iteration {iteration}")
+        def stall() -> Stall:
+            return Stall(f"node: waited too long for the update token of iteration {iteration}")
+
+        self._until(lambda: iteration in self.tokens, timeout, stall)
         return self.tokens.pop(iteration)
 
     def peers(
@@ -347,18 +358,20 @@ class _Inbox:
     ) -> dict[int, np.ndarray]:
         """The values of one phase of an iteration's update from ``sources`` (itself
         excluded)."""
-        deadline = time.monotonic() + timeout
         key, others = (iteration, phase), sources - {self.agent}
-        while len(self.peer_values.get(key, {})) < len(others):
+
+        def stall() -> Stall:
             missing = sorted(others - set(self.peer_values.get(key, {})))
             what = f"the {phase} of iteration {iteration} from agents {missing}"
-            self._pump(deadline, what, tuple(f"node/{j}" for j in missing))
+            return Stall(f"node: waited too long for {what}", tuple(f"node/{j}" for j in missing))
+
+        self._until(lambda: len(self.peer_values.get(key, ())) >= len(others), timeout, stall)
         return self.peer_values.pop(key, {})
 
     def wait_stop(self, timeout: float) -> None:
         try:
-            deadline = time.monotonic() + timeout
-            while True:
-                self._pump(deadline, "the stop signal")
+            self._until(
+                lambda: False, timeout, lambda: Stall("node: waited too long for the stop signal")
+            )
         except SystemExit:
             return

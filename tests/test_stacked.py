@@ -237,6 +237,7 @@ def test_the_scale_bench_reports_agent_steps_beside_its_calibration(tmp_path):
     result = json.loads(out.read_text())
     small, large = result["rows"]
     assert (small["agents"], large["agents"]) == (4, 6)
+    assert small["stacked"] and large["stacked"]  # the trainer stacks by shape
     assert small["over_smallest_task"] == 1.0 and large["over_smallest_task"] > 0
     assert large["agent_steps_per_s"] == large["env_steps_per_s"] * 6
     assert all(c > 0 for c in result["calibration_steps_per_s"])
