@@ -114,11 +114,14 @@ def _speed(rows: list[dict], per_iteration: int) -> dict:
     rollout_s = sum(r["rollout_s"] for r in rows)
     wall_s = sum(r["wall_time_s"] for r in rows)
     steps = per_iteration * len(rows)
-    return {
+    out = {
         "rollout_env_steps_per_s": round(steps / rollout_s),
         "end_to_end_env_steps_per_s": round(steps / wall_s),
         "iteration_s": round(wall_s / len(rows), 2),
     }
+    if all("cpu_s" in r for r in rows):  # the in-process trainer's, every thread of it
+        out["cpu_s_per_iteration"] = round(sum(r["cpu_s"] for r in rows) / len(rows), 2)
+    return out
 
 
 def _cluster_measures(run_dir: Path, rows: list[dict]) -> dict:
@@ -231,9 +234,13 @@ def bench(
     groups: list[int],
     per_process: tuple[int, ...] = (1,),
 ) -> dict:
-    physics = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
-    with busy_sibling():
-        contended = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
+    """One task's runs. A task without MuJoCo physics (the wireless grid) has no
+    physics-only speed, so its ratios are the cluster's against the in-process trainer's."""
+    physics = contended = None
+    if task_info(task)["dt"] is not None:
+        physics = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
+        with busy_sibling():
+            contended = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
     inproc = run_speed_alone(SpeedRun("inproc", task, envs, rollout, iterations))
     out = {
         "task": task,
@@ -246,25 +253,37 @@ def bench(
         zenoh = run_speed_alone(SpeedRun("zenoh", task, envs, rollout, iterations, g, k))
         name = f"g{g}" if k == 1 else f"g{g}_k{k}"
         out[f"zenoh_{name}"] = zenoh
-        out[f"ratios_{name}"] = {
-            "inproc_rollout_over_physics": round(inproc["rollout_env_steps_per_s"] / physics, 3),
-            "zenoh_rollout_over_physics": round(zenoh["rollout_env_steps_per_s"] / physics, 3),
-            "zenoh_end_to_end_over_physics": round(
-                zenoh["end_to_end_env_steps_per_s"] / physics, 3
-            ),
-            "zenoh_end_to_end_over_inproc": round(
-                zenoh["end_to_end_env_steps_per_s"] / inproc["end_to_end_env_steps_per_s"], 3
-            ),
-            "cpu_limit_end_to_end_over_physics": round(
-                zenoh["cpu_limit_end_to_end_env_steps_per_s"] / physics, 3
-            ),
-            # mj_step's speed inside the cluster over its speed alone: the rollout's ceiling
-            # on a machine whose cores share one physical core
-            "physics_in_cluster_over_physics": round(
-                envs * rollout / zenoh["sim_physics_s_per_iteration"] / physics, 3
-            ),
-        }
+        out[f"ratios_{name}"] = _ratios(zenoh, inproc, physics, envs * rollout)
     return out
+
+
+def _ratios(zenoh: dict, inproc: dict, physics: float | None, per_iteration: int) -> dict:
+    out = {
+        "zenoh_end_to_end_over_inproc": round(
+            zenoh["end_to_end_env_steps_per_s"] / inproc["end_to_end_env_steps_per_s"], 3
+        ),
+        # the whole cluster's CPU (simulator, nodes, coordinator and its router) per
+        # iteration over the in-process trainer's for the same iteration
+        "zenoh_cpu_over_inproc": round(
+            sum(zenoh["cpu_s_per_iteration"].values()) / inproc["cpu_s_per_iteration"], 3
+        ),
+    }
+    if physics is None:
+        return out
+    return {
+        "inproc_rollout_over_physics": round(inproc["rollout_env_steps_per_s"] / physics, 3),
+        "zenoh_rollout_over_physics": round(zenoh["rollout_env_steps_per_s"] / physics, 3),
+        "zenoh_end_to_end_over_physics": round(zenoh["end_to_end_env_steps_per_s"] / physics, 3),
+        **out,
+        "cpu_limit_end_to_end_over_physics": round(
+            zenoh["cpu_limit_end_to_end_env_steps_per_s"] / physics, 3
+        ),
+        # mj_step's speed inside the cluster over its speed alone: the rollout's ceiling
+        # on a machine whose cores share one physical core
+        "physics_in_cluster_over_physics": round(
+            per_iteration / zenoh["sim_physics_s_per_iteration"] / physics, 3
+        ),
+    }
 
 
 @contextlib.contextmanager

@@ -43,6 +43,7 @@ TIMING_COLUMNS = (
     "sim_physics_s",
     "actor_update_s",
     "critic_update_s",
+    "cpu_s",
 )
 
 

@@ -201,6 +201,14 @@ class InprocRunner(BaseRunner):
         self.acting: list[StackedActing] = []
         self._critic_thread = ThreadPoolExecutor(1, thread_name_prefix="critics")
 
+    def iterate(self) -> tuple[dict, float]:
+        cpu = time.process_time()
+        stats, rollout = super().iterate()
+        # every thread of this process: the CPU the cluster's processes spend on the same
+        # iteration (bench.cluster compares the two)
+        stats["cpu_s"] = round(time.process_time() - cpu, 4)
+        return stats, rollout
+
     def _stacks(self, shared) -> list[list[int]]:
         """The stacks the cluster would form: by shape within each node process of
         ``agents_per_process`` agents (all agents in one where it is unset)."""

@@ -132,6 +132,8 @@ def test_run_directory_contents(tmp_path, small_run):
     for row in runner.run_dir.read_metrics():
         assert 0 <= float(row["cost_critic_clip_fraction.0"]) <= 1
         assert float(row["cost_advantage_std.0"]) >= 0
+        # the process's CPU over the iteration, every thread of it
+        assert float(row["cpu_s"]) > 0
     ckpt = runner.run_dir.load_checkpoint()
     learner = ckpt["runner"]["learners"][0]
     for key in (
