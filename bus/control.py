@@ -60,6 +60,21 @@ def ready(position: Position) -> dict:
     return {"iteration": position.iteration, "epoch": position.epoch, "ready": True}
 
 
+def agent_list(agents: list[int], limit: int = 8) -> str:
+    """``[3, 5]`` as it is; a list longer than ``limit`` as its runs of consecutive agents,
+    ``[0-91, 138-275] (230 agents)``, so an error at 400 agents stays one readable line."""
+    if len(agents) <= limit:
+        return str(list(agents))
+    runs: list[list[int]] = []
+    for a in sorted(agents):
+        if runs and a == runs[-1][1] + 1:
+            runs[-1][1] = a
+        else:
+            runs.append([a, a])
+    text = ", ".join(str(lo) if lo == hi else f"{lo}-{hi}" for lo, hi in runs)
+    return f"[{text}] ({len(agents)} agents)"
+
+
 class Stall(TimeoutError):
     """A wait that timed out: what the process waited for, and the processes it waited on
     (``suspects``: names such as ``node/3``; empty when it cannot tell)."""

@@ -229,7 +229,11 @@ class Bus:
             self.traffic.count("in", kind, peer, len(payload))
             self.inbox.put((kind, peer, str(sample.key_expr), payload))
 
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        # on Zenoh's own receiving thread: a plain callback gets a Python thread of its own
+        # per subscription (23 agents of a host: ~270 threads, two thread hand-overs and GIL
+        # handoffs per message); this one only counts the sample and queues it
+        handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        self._declared.append(self.session.declare_subscriber(key, handler))
 
     def subscribe_pull(self, key: str) -> None:
         """Exact-key subscription whose samples wait in Zenoh's own queue until ``take``

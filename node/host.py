@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bus.control import Stall
+from bus.control import Stall, agent_list
 from node.agent.learner import Learner
 from node.stacked import (
     StackedActing,
@@ -57,7 +57,7 @@ class CriticJob:
             missing = sorted(set(self.members) - set(self.handed))
             raise Stall(
                 f"node {agent}: the critic update of its stack waited too long for agents "
-                f"{missing}",
+                f"{agent_list(missing)}",
                 tuple(f"node/{j}" for j in missing),
             )
         if self.error is not None:
@@ -127,7 +127,8 @@ class HostStacks:
                 if left <= 0:
                     missing = sorted(set(members) - set(self._inputs.get(key, {})))
                     raise Stall(
-                        f"node {agent}: its stack waited too long for {what} of agents {missing}",
+                        f"node {agent}: its stack waited too long for {what} of agents "
+                        f"{agent_list(missing)}",
                         tuple(f"node/{j}" for j in missing),
                     )
                 self._cond.wait(left)

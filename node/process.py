@@ -23,7 +23,15 @@ import numpy as np
 import torch
 
 from bus.checks import columns_problem, consensus_check, group_problem, peer_check, token_check
-from bus.control import START, IterationStore, Position, Stall, rewind_from, run_role
+from bus.control import (
+    START,
+    IterationStore,
+    Position,
+    Stall,
+    agent_list,
+    rewind_from,
+    run_role,
+)
 from bus.keys import COORDINATOR, SIMULATOR
 from bus.session import Bus
 from bus.traffic import CpuSplit, cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
@@ -340,7 +348,7 @@ class _Inbox:
 
         def stall() -> Stall:
             missing = sorted(self.hood - set(self.pending.get(key, {})))
-            what = f"step {seq} (env group {group}) states of agents {missing}"
+            what = f"step {seq} (env group {group}) states of agents {agent_list(missing)}"
             return Stall(f"node: waited too long for {what}", (f"{SIMULATOR}/0",))
 
         self._until(lambda: len(self.pending.get(key, ())) >= need, timeout, stall)
@@ -362,7 +370,7 @@ class _Inbox:
 
         def stall() -> Stall:
             missing = sorted(others - set(self.peer_values.get(key, {})))
-            what = f"the {phase} of iteration {iteration} from agents {missing}"
+            what = f"the {phase} of iteration {iteration} from agents {agent_list(missing)}"
             return Stall(f"node: waited too long for {what}", tuple(f"node/{j}" for j in missing))
 
         self._until(lambda: len(self.peer_values.get(key, ())) >= len(others), timeout, stall)

@@ -16,13 +16,22 @@ from pathlib import Path
 import numpy as np
 
 from bus.checks import columns_problem, group_problem
-from bus.control import START, IterationStore, Position, Stall, rewind_from, run_role
+from bus.control import (
+    START,
+    IterationStore,
+    Position,
+    Stall,
+    agent_list,
+    rewind_from,
+    run_role,
+)
 from bus.keys import SIMULATOR
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from simulator.env import make_groups
 
 SIM_STATE = "sim"  # per-iteration env state files: sim.it<k>.pkl
+KEYS_NAMED = 8  # the missing actions' keys an error names (then how many more)
 
 
 class MissingActionError(Stall):
@@ -228,10 +237,12 @@ class _ActionInbox:
         for agent in range(self.n):  # whatever has come in by now
             self._pull(agent, 0.0)
         missing = [i for i in range(self.n) if want not in self.early[i]]
+        keys = [self.bus.keys.action(i) for i in missing[:KEYS_NAMED]]
+        more = len(missing) - len(keys)
         raise MissingActionError(
             f"simulator: no action for step {want[0]} (env group {want[1]}) from agent(s) "
-            f"{missing} (keys {', '.join(self.bus.keys.action(i) for i in missing)}) "
-            f"within {timeout:.0f} s",
+            f"{agent_list(missing)} (keys {', '.join(keys)}{f' and {more} more' if more else ''})"
+            f" within {timeout:.0f} s",
             suspects=[f"node/{i}" for i in missing],
         )
 

@@ -184,3 +184,12 @@ def test_the_simulators_largest_report_fits_its_limit_at_400_agents():
     assert 1 << 20 < len(payload) <= limit
     guard = Guard(keys, 0, Keyring.plain("coordinator/0", RUN_KEY), {keys.report("sim"): limit})
     assert guard.admit("report", "sim", keys.report("sim"), payload) is not None
+
+
+def test_an_error_names_many_missing_agents_by_their_runs():
+    from bus.control import agent_list
+
+    assert agent_list([5]) == "[5]"
+    assert agent_list(list(range(8))) == str(list(range(8)))
+    missing = [*range(92), *range(138, 276), 300]
+    assert agent_list(missing) == "[0-91, 138-275, 300] (231 agents)"
