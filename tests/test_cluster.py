@@ -309,3 +309,29 @@ def test_a_simultaneous_preset_hands_every_agent_its_token_at_once(tmp_path):
     }
     for a in traffic_report(tmp_path / "zenoh")["agents"]:
         assert a["token_msgs_in_per_iteration"] == a["token_msgs_out_per_iteration"] == 1
+
+
+def test_a_process_subscribed_to_many_keys_gets_no_python_thread_per_subscription():
+    # zenoh-python's default runs each subscription's callback on a thread of its own: a
+    # host of 23 agents had ~270, and every message crossed two threads (bus/session.py)
+    import threading
+
+    from bus.keys import KeySpace
+    from bus.session import Bus, RawSession
+
+    endpoint, keys = free_endpoint(), KeySpace("threads")
+    with Bus(keys, "router", endpoint, sender="coordinator") as bus:
+        before = threading.active_count()
+        for i in range(30):
+            bus.subscribe(keys.state(i))
+        outsider = RawSession("client", endpoint)
+        try:
+            deadline = time.monotonic() + 30
+            while bus.inbox.qsize() < 30 and time.monotonic() < deadline:
+                for i in range(30):  # until every subscription has delivered a sample
+                    outsider.put(keys.state(i), b"x")
+                time.sleep(0.2)
+        finally:
+            outsider.close()
+        assert bus.inbox.qsize() >= 30
+        assert threading.active_count() - before < 5
