@@ -24,6 +24,10 @@ from simulator.tasks import make_task
 
 CONFIG_FETCH_TIMEOUT_S = 60.0
 _CONNECTING = threading.Lock()
+# a run's topology and message limits, made once per process: the agents of a host share
+# them (at 1,000 agents the pair is ~12 MB, its graph's n x n arrays, per agent otherwise)
+_SHARED: dict[tuple[str, str], tuple] = {}
+_SHARED_LOCK = threading.Lock()
 
 
 def _terminate(signum, frame):  # turn SIGTERM into a normal exit so sessions close
@@ -113,14 +117,11 @@ def _serve(args: argparse.Namespace, agent: int | None, hosted: tuple[int, ...] 
                 keyring=ring,
             )
         with bus:
-            cfg = config_from_toml(
-                bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode(),
-                where=f"config of run {args.run}",
-            )
+            text = bus.fetch(keys.ctl("config"), CONFIG_FETCH_TIMEOUT_S).decode()
+            cfg = config_from_toml(text, where=f"config of run {args.run}")
             if ring is None:
                 bus.keyring = Keyring.plain(who, _run_key(bus, keys, cfg))
-            topology = cfg.topology()
-            bus.guard.limits = cfg.message_limits(keys, topology)
+            topology, bus.guard.limits = _topology_and_limits(cfg, text, keys)
             position = Position.from_bytes(bus.fetch(keys.ctl("position"), CONFIG_FETCH_TIMEOUT_S))
             where = "" if position == START else f", resuming after iteration {position.iteration}"
             print(
@@ -156,6 +157,16 @@ def _run_key(bus: Bus, keys: KeySpace, cfg) -> bytes:
     if len(key) != KEY_BYTES:
         raise ValueError(f"the coordinator's run key has {len(key)} bytes, not {KEY_BYTES}")
     return key
+
+
+def _topology_and_limits(cfg, text: str, keys: KeySpace) -> tuple:
+    """The run's topology and largest message per key, shared by the agents of this
+    process that run the same config (both are read-only)."""
+    with _SHARED_LOCK:
+        if (keys.run, text) not in _SHARED:
+            topology = cfg.topology()
+            _SHARED[(keys.run, text)] = (topology, cfg.message_limits(keys, topology))
+        return _SHARED[(keys.run, text)]
 
 
 def _node(
