@@ -29,6 +29,9 @@ PULL_PAUSE_S = (2e-5, 1e-3)  # polling back-off of ``take``: first and longest p
 
 
 MAX_PENDING_HANDSHAKES = 1000
+# Zenoh's router admits 1,000 client sessions by default: one per agent plus the simulator
+# is 1,001 at 1,000 agents, and the last one to connect times out
+MAX_SESSIONS = 100_000
 HANDSHAKE_TIMEOUT_MS = 60_000
 # a client keeps trying this long: hundreds of processes start at once on a loaded machine
 CONNECT_TIMEOUT_MS = 120_000
@@ -66,6 +69,7 @@ def make_config(
         # hundreds of agents connect at once (Zenoh's defaults: 100 pending handshakes,
         # 10 s each), on machines whose cores the learners are busy with
         conf.insert_json5("transport/unicast/accept_pending", str(MAX_PENDING_HANDSHAKES))
+        conf.insert_json5("transport/unicast/max_sessions", str(MAX_SESSIONS))
         conf.insert_json5("transport/unicast/accept_timeout", str(HANDSHAKE_TIMEOUT_MS))
         if admin:
             conf.insert_json5(

@@ -25,7 +25,7 @@ from simulator.tasks import make_task
 CONFIG_FETCH_TIMEOUT_S = 60.0
 _CONNECTING = threading.Lock()
 # a run's topology and message limits, made once per process: the agents of a host share
-# them (at 1,000 agents the pair is ~12 MB, its graph's n x n arrays, per agent otherwise)
+# them (at 1,000 agents the pair is ~12 MB, per agent otherwise)
 _SHARED: dict[tuple[str, str], tuple] = {}
 _SHARED_LOCK = threading.Lock()
 
