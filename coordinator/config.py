@@ -15,7 +15,7 @@ from simulator.catalog import Topology, make_topology
 from simulator.graph import GRAPH_KINDS, make_graph
 from simulator.interface import COST_MODES, REWARD_MODES, Discrete
 from simulator.pettingzoo_task import pettingzoo_task_name
-from simulator.saute import SauteSpec
+from simulator.saute import SauteSpec, SimmerSpec
 from simulator.tasks import TASK_VERSION, TaskError, make_task
 
 TRANSPORTS = ("zenoh", "inproc")
@@ -80,6 +80,15 @@ class RunConfig:
     saute: bool = False
     saute_gamma: float = 0.999
     saute_unsafe_reward: float = -1.0
+    # Simmer (simulator/saute.py): Saute with the episode budget scheduled by a PID on the
+    # episode cost, once per rollout, from simmer_start (None: the limit) up to the limit
+    simmer: bool = False
+    simmer_start: float | None = None
+    simmer_kp: float = 5e-4
+    simmer_ki: float = 1e-5
+    simmer_kd: float = 0.0
+    simmer_polyak: float = 0.995
+    simmer_window: int = 100
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     # ---------------------------------------------------------------- derived
@@ -115,18 +124,46 @@ class RunConfig:
         Saute every state has the budget's column more."""
         diameter = make_graph(make_task(self.task), self.graph).diameter
         topology = make_topology(self.task, self.graph, self.resolved_kappa(diameter))
-        if not self.saute:
+        if not self.budgeted:
             return topology
         return replace(topology, state_dims=tuple(d + 1 for d in topology.state_dims))
 
+    @property
+    def budgeted(self) -> bool:
+        """Saute's budget in the state (Simmer is Saute with a scheduled budget)."""
+        return self.saute or self.simmer
+
     def saute_spec(self) -> SauteSpec | None:
         """The Saute budget the envs carry, or None without it."""
-        if not self.saute:
+        if not self.budgeted:
             return None
         length = self.resolved_episode_length(make_task(self.task).episode_length)
+        simmer = None
+        if self.simmer:
+            start = self.learner.cost_limit if self.simmer_start is None else self.simmer_start
+            simmer = SimmerSpec(
+                start,
+                self.simmer_kp,
+                self.simmer_ki,
+                self.simmer_kd,
+                self.simmer_polyak,
+                self.simmer_window,
+            )
         return SauteSpec(
-            self.learner.cost_limit, length, self.saute_gamma, self.saute_unsafe_reward
+            self.learner.cost_limit, length, self.saute_gamma, self.saute_unsafe_reward, simmer
         )
+
+    def _validate_simmer(self) -> None:
+        limit = self.learner.cost_limit
+        if self.simmer_start is not None and not 0 < self.simmer_start <= limit:
+            raise ConfigError(
+                f"simmer_start must lie in (0, learner.cost_limit = {limit}], got "
+                f"{self.simmer_start}; leave it unset to start at the limit"
+            )
+        if not 0 <= self.simmer_polyak < 1:
+            raise ConfigError(f"simmer_polyak must lie in [0, 1), got {self.simmer_polyak}")
+        if self.simmer_window < 1:
+            raise ConfigError(f"simmer_window must be >= 1 episode, got {self.simmer_window}")
 
     def message_limits(self, keys, topology: Topology) -> dict[str, int]:
         """The largest legitimate message per key of this run, in bytes (bus/schema.py)."""
@@ -235,13 +272,15 @@ class RunConfig:
                 f"preset {self.preset} learns a Q-value per action and needs discrete "
                 f"actions; {self.task} has continuous ones: use a wireless task"
             )
-        if self.saute and not 0 < self.saute_gamma <= 1:
+        if self.budgeted and not 0 < self.saute_gamma <= 1:
             raise ConfigError(f"saute_gamma must lie in (0, 1], got {self.saute_gamma}")
-        if self.saute and self.learner.cost_limit <= 0:
+        if self.budgeted and self.learner.cost_limit <= 0:
             raise ConfigError(
                 f"saute spends a budget of learner.cost_limit ({self.learner.cost_limit}); "
                 "give a limit > 0"
             )
+        if self.simmer:
+            self._validate_simmer()
         try:
             self.learner.validate()
         except ValueError as err:

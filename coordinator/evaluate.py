@@ -5,7 +5,7 @@ and can render one copy offscreen to an MP4."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -89,8 +89,11 @@ def evaluate(
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
     pol = load_policies(run_dir)
     cfg = pol.cfg
+    saute = cfg.saute_spec()
+    if saute is not None:  # Simmer's policy is judged at the limit its schedule ends at
+        saute = replace(saute, simmer=None)
     env = make_env(
-        cfg.task, min(num_envs, episodes), cfg.cost_mode, cfg.episode_length, saute=cfg.saute_spec()
+        cfg.task, min(num_envs, episodes), cfg.cost_mode, cfg.episode_length, saute=saute
     )
     scene = env.env if isinstance(env, SauteEnv) else env  # what a camera can film
     if video and not isinstance(scene, MujocoVecEnv):

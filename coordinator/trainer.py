@@ -28,6 +28,7 @@ from node.stacked import (
 from simulator.diagnostics import CostAlongX
 from simulator.env import make_groups
 from simulator.interface import group_slices
+from simulator.saute import control_budgets
 
 
 def agent_groups(n: int, per: int) -> list[list[int]]:
@@ -278,6 +279,7 @@ class InprocRunner(BaseRunner):
         return {
             **episode_stats(returns, costs),
             **cost_geography(e.take_diagnostics() for e in self.envs),
+            **control_budgets(self.envs, costs),
         }
 
     def train(self) -> dict:

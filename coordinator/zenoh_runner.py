@@ -324,6 +324,7 @@ class ZenohRunner(BaseRunner):
         return {
             **episode_stats(report["returns"], report["costs"]),
             **cost_geography(parts),
+            **report.get("stats", {}),
             **report.get("timing", {}),
         }
 

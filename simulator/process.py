@@ -29,6 +29,7 @@ from bus.keys import SIMULATOR
 from bus.session import Bus
 from bus.traffic import cpu_seconds, peak_rss_mb, zenoh_cpu_seconds
 from simulator.env import make_groups
+from simulator.saute import control_budgets
 
 SIM_STATE = "sim"  # per-iteration env state files: sim.it<k>.pkl
 KEYS_NAMED = 8  # the missing actions' keys an error names (then how many more)
@@ -113,6 +114,7 @@ def _simulate(bus: Bus, cfg, topology, groups: list, first: int, store: Iteratio
             for i in range(n):
                 costs[i] += result.episode_costs[i, done].tolist()
         if (seq + 1) % T == 0:
+            budget = control_budgets(groups, costs)  # before the state a rewind restarts from
             if store.directory is not None:  # the envs where a rewind to this iteration starts
                 state = pickle.dumps([e.get_state() for e in groups])
                 store.save((seq + 1) // T, lambda path, state=state: path.write_bytes(state))
@@ -123,6 +125,7 @@ def _simulate(bus: Bus, cfg, topology, groups: list, first: int, store: Iteratio
                     "returns": returns,
                     "costs": costs,
                     "diagnostics": _diagnostics(groups),
+                    "stats": budget,
                     "timing": {
                         **clock.summary(),
                         "sim_physics_s": round(sum(e.physics_s for e in groups), 3),

@@ -1,5 +1,8 @@
 """Saute (simulator/saute.py): the budget each copy carries, the reward once it is spent,
-its checkpoint, and the option on both transports with the same numbers."""
+its checkpoint, and the option on both transports with the same numbers; Simmer's schedule
+of that budget likewise."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,7 +12,7 @@ from coordinator.config import ConfigError
 from coordinator.rundir import RunDir
 from coordinator.runners import start_run
 from simulator.env import make_env
-from simulator.saute import SauteEnv, SauteSpec
+from simulator.saute import BudgetController, SauteEnv, SauteSpec, SimmerSpec, control_budgets
 from tests.cluster_util import cfg, deterministic
 
 TASK, B = "halfcheetah_2x3", 3
@@ -101,11 +104,86 @@ def test_saute_runs_the_same_on_both_transports(tmp_path):
         assert width == plain.topology.input_dim(agent) + len(plain.neighbourhoods[agent])
 
 
+def test_simmer_steps_the_budget_by_omnisafes_pid():
+    """Three steps written out: the error d_k − J_c smoothed by polyak, the integral the sum
+    of the smoothed errors, the derivative the last step's clipping, the step within ±1,
+    J_c the mean over the window's episodes (γ_s = 1: no discounting of units)."""
+    simmer = SimmerSpec(start=10.0, kp=0.1, ki=0.01, kd=0.5, polyak=0.5, window=3)
+    c = BudgetController(SauteSpec(25.0, 1000, gamma=1.0, simmer=simmer))
+    assert c.budget == 10.0 and c.fraction == 0.4
+    c.step([20.0, 30.0])
+    e1 = 0.5 * (10.0 - 25.0)
+    raw1 = 0.1 * e1 + 0.01 * e1
+    assert c.budget == pytest.approx(10.0 + raw1)
+    c.step([40.0])  # the window: 20, 30, 40
+    b1 = 10.0 + raw1
+    e2 = 0.5 * e1 + 0.5 * (b1 - 30.0)
+    raw2 = 0.1 * e2 + 0.01 * (e1 + e2) + 0.5 * (raw1 - raw1)
+    assert raw2 < -1 and c.budget == pytest.approx(b1 - 1.0)  # the step clipped to −1
+    c.step([])  # no episode ended: the window's J_c again
+    b2 = b1 - 1.0
+    e3 = 0.5 * e2 + 0.5 * (b2 - 30.0)
+    raw3 = 0.1 * e3 + 0.01 * (e1 + e2 + e3) + 0.5 * (-1.0 - raw2)
+    assert c.budget == pytest.approx(b2 + max(raw3, -1.0))
+
+
+def test_simmer_keeps_the_budget_within_the_limit():
+    simmer = SimmerSpec(start=5.0, kp=1.0, polyak=0.0)
+    up = BudgetController(SauteSpec(25.0, 1000, simmer=simmer))
+    for _ in range(30):
+        up.step([0.0] * 4)
+    assert up.budget == pytest.approx(up.upper) and up.fraction == pytest.approx(1.0)
+    down = BudgetController(SauteSpec(25.0, 1000, simmer=simmer))
+    for _ in range(30):
+        down.step([500.0])
+    assert 0 < down.budget <= 1e-6
+
+
+def test_simmer_starts_each_episode_at_the_scheduled_budget_and_checkpoints_it():
+    """z starts at d_k / d; after a rollout without cost the controller raises d_k and the
+    next episodes start higher; the schedule travels in the env's state."""
+    simmer = SimmerSpec(start=2.5, kp=1.0, polyak=0.0)
+    spec = SauteSpec(cost_limit=5.0, episode_length=50, gamma=1.0, simmer=simmer)
+    env = SauteEnv(make_env(TASK, B, episode_length=50), spec)
+    assert np.all(env.reset(1)[0][:, -1] == 0.5)
+    g = np.random.default_rng(0)
+    for _ in range(50):
+        result = env.step(_actions(env, g))
+    assert result.done.all()
+    steps = [control_budgets([env], [[0.0] * B] * env.n_agents) for _ in range(3)]
+    assert steps == [{"simmer_budget": b} for b in (3.5, 4.5, 5.0)]  # steps of at most 1
+    copy = SauteEnv(make_env(TASK, B, episode_length=50), spec)
+    copy.load_state(env.get_state())
+    for e in (env, copy):
+        assert e.controller.budget == 5.0 and e.start == 1.0
+        assert np.all(e.step(_actions(e, np.random.default_rng(1))).final_states[0][:, -1] > 0)
+    plain = SauteEnv(make_env(TASK, B, episode_length=50), replace(spec, simmer=None))
+    with pytest.raises(ValueError, match="differ in Simmer's budget schedule"):
+        plain.load_state(env.get_state())
+
+
+@pytest.mark.cluster
+def test_simmer_runs_the_same_on_both_transports(tmp_path):
+    """The schedule steps in the simulator process and in the in-process trainer at each
+    rollout's end: the same budgets, the same metrics bit for bit."""
+    over = {"simmer": True, "simmer_start": 1.0, "simmer_kp": 0.5, "learner.cost_limit": 2.0}
+    over["steps"] = 2400
+    start_run(cfg("zenoh", **over), tmp_path / "zenoh").run(progress=False)
+    start_run(cfg("inproc", **over), tmp_path / "inproc").run(progress=False)
+    rows = RunDir(tmp_path / "inproc").read_metrics()
+    assert deterministic(RunDir(tmp_path / "zenoh").read_metrics()) == deterministic(rows)
+    budgets = [float(r["simmer_budget"]) for r in rows]
+    assert len(set(budgets)) > 1 and all(0 < b <= 2.0 for b in budgets)
+
+
 @pytest.mark.parametrize(
     "over, match",
     [
         ({"saute": True, "saute_gamma": 0.0}, "saute_gamma must lie in"),
         ({"saute": True, "learner.cost_limit": 0.0}, "saute spends a budget"),
+        ({"simmer": True, "simmer_start": 30.0}, "simmer_start must lie in"),
+        ({"simmer": True, "simmer_polyak": 1.0}, "simmer_polyak must lie in"),
+        ({"simmer": True, "simmer_window": 0}, "simmer_window must be >= 1"),
     ],
 )
 def test_bad_saute_settings_are_clear_errors(over, match):
