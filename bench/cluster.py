@@ -65,6 +65,7 @@ class SpeedRun:
     iterations: int
     groups: int = 1
     per_process: int = 1
+    stack: bool = False  # stack_agents on both transports (in-process: every agent in one)
 
 
 def run_speed_alone(spec: SpeedRun) -> dict:
@@ -90,6 +91,7 @@ def run_speed(spec: SpeedRun) -> dict:
             "num_envs": spec.envs,
             "env_groups": spec.groups,
             "agents_per_process": spec.per_process,
+            "stack_agents": spec.stack,
             "rollout_length": spec.rollout,
             "steps": spec.iterations * spec.envs * spec.rollout,
             "endpoint": free_endpoint(),
@@ -233,6 +235,7 @@ def bench(
     iterations: int,
     groups: list[int],
     per_process: tuple[int, ...] = (1,),
+    stack: bool = False,
 ) -> dict:
     """One task's runs. A task without MuJoCo physics (the wireless grid) has no
     physics-only speed, so its ratios are the cluster's against the in-process trainer's."""
@@ -241,7 +244,7 @@ def bench(
         physics = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
         with busy_sibling():
             contended = bench_task(task, envs, 300)["mj_step_env_steps_per_s"]
-    inproc = run_speed_alone(SpeedRun("inproc", task, envs, rollout, iterations))
+    inproc = run_speed_alone(SpeedRun("inproc", task, envs, rollout, iterations, stack=stack))
     out = {
         "task": task,
         "physics_only_env_steps_per_s": physics,
@@ -250,7 +253,7 @@ def bench(
     }
     runs = [(g, 1) for g in groups] + [(1, k) for k in per_process if k != 1]
     for g, k in runs:
-        zenoh = run_speed_alone(SpeedRun("zenoh", task, envs, rollout, iterations, g, k))
+        zenoh = run_speed_alone(SpeedRun("zenoh", task, envs, rollout, iterations, g, k, stack))
         name = f"g{g}" if k == 1 else f"g{g}_k{k}"
         out[f"zenoh_{name}"] = zenoh
         out[f"ratios_{name}"] = _ratios(zenoh, inproc, physics, envs * rollout)
@@ -338,6 +341,12 @@ def main() -> None:
         default=[1],
         help="agents per node process in the first task's runs (G = 1)",
     )
+    parser.add_argument(
+        "--stack",
+        action="store_true",
+        help="stack_agents on both transports; the in-process trainer then stacks every agent, "
+        "as a node process hosting all of them does (--agents-per-process N)",
+    )
     parser.add_argument("--json")
     parser.add_argument("--child", help=argparse.SUPPRESS)  # one run_speed, as JSON args
     args = parser.parse_args()
@@ -347,7 +356,9 @@ def main() -> None:
     results = []
     for k, task in enumerate(args.tasks):
         groups, per = (args.groups, args.agents_per_process) if k == 0 else ([1], (1,))
-        results.append(bench(task, args.envs, args.rollout, args.iterations, groups, per))
+        results.append(
+            bench(task, args.envs, args.rollout, args.iterations, groups, per, args.stack)
+        )
         print(json.dumps(results[-1], indent=2), flush=True)
     out = {
         "machine": machine(),
@@ -355,6 +366,7 @@ def main() -> None:
         "rollout": args.rollout,
         "iterations": args.iterations,
         "kappa": 1,
+        "stack_agents": args.stack,
         "targets": TARGETS,
         "results": results,
         "scaling": scaling(results),
