@@ -155,7 +155,14 @@ class RunConfig:
 
     def _validate_simmer(self) -> None:
         limit = self.learner.cost_limit
-        if self.simmer_start is not None and not 0 < self.simmer_start <= limit:
+        start = self.simmer_start
+        if start is not None and (not isinstance(start, int | float) or isinstance(start, bool)):
+            raise ConfigError(f"simmer_start must be a number (an episode cost), got {start!r}")
+        if not isinstance(self.simmer_window, int) or isinstance(self.simmer_window, bool):
+            raise ConfigError(
+                f"simmer_window must be a whole number of episodes, got {self.simmer_window!r}"
+            )
+        if start is not None and not 0 < start <= limit:
             raise ConfigError(
                 f"simmer_start must lie in (0, learner.cost_limit = {limit}], got "
                 f"{self.simmer_start}; leave it unset to start at the limit"

@@ -184,6 +184,8 @@ def test_simmer_runs_the_same_on_both_transports(tmp_path):
         ({"simmer": True, "simmer_start": 30.0}, "simmer_start must lie in"),
         ({"simmer": True, "simmer_polyak": 1.0}, "simmer_polyak must lie in"),
         ({"simmer": True, "simmer_window": 0}, "simmer_window must be >= 1"),
+        ({"simmer": True, "simmer_window": 10.5}, "simmer_window must be a whole number"),
+        ({"simmer": True, "simmer_start": "x"}, "simmer_start must be a number"),
     ],
 )
 def test_bad_saute_settings_are_clear_errors(over, match):
