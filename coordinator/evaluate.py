@@ -90,7 +90,7 @@ def evaluate(
     pol = load_policies(run_dir)
     cfg = pol.cfg
     saute = cfg.saute_spec()
-    if saute is not None:  # Simmer's policy is judged at the limit its schedule ends at
+    if saute is not None:  # evaluated at the limit (z₀ = 1) wherever Simmer's schedule ended
         saute = replace(saute, simmer=None)
     env = make_env(
         cfg.task, min(num_envs, episodes), cfg.cost_mode, cfg.episode_length, saute=saute

@@ -52,16 +52,20 @@ class SauteSpec:
     simmer: SimmerSpec | None = None
 
     @property
+    def discounted_steps(self) -> float:
+        g, length = self.gamma, self.episode_length
+        return length if g == 1 else (1 - g**length) / (1 - g)
+
+    @property
     def discount(self) -> float:
         """An episode's discounted steps over its steps: the factor that takes an episode
         cost to the units z is spent in."""
-        g, length = self.gamma, self.episode_length
-        return 1.0 if g == 1 else (1 - g**length) / (1 - g) / length
+        return self.discounted_steps / self.episode_length
 
     @property
     def budget(self) -> float:
         """b: the per-step cost that spends the budget in an episode, discounted as z is."""
-        return self.cost_limit * self.discount
+        return self.cost_limit * self.discounted_steps / self.episode_length
 
 
 class BudgetController:
