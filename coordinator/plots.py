@@ -74,8 +74,8 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path) -> list[Path]:
         ax_c.axhline(
             limit, color="black", linestyle=":", linewidth=1, label=f"cost limit {limit:g}"
         )
-    ax_r.set(title="episode reward (the latest episode of each copy)", xlabel="env steps")
-    ax_c.set(title="episode cost (mean over agents, same episodes)", xlabel="env steps")
+    ax_r.set(title="episode reward (each copy's latest)", xlabel="env steps")
+    ax_c.set(title="episode cost (mean over agents)", xlabel="env steps")
     if located:
         axes[2].set(title="torso_0's x at the episodes' end (m)", xlabel="env steps")
     handles, labels = ax_c.get_legend_handles_labels()
